@@ -1,0 +1,1 @@
+"""jaxpose: differentiable PPN + MARN 6D object pose estimation in JAX."""

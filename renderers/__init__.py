@@ -1,0 +1,1 @@
+"""Warp-lang rasteriser with a differentiable JAX shading and silhouette stage."""
