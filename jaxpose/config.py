@@ -1,0 +1,303 @@
+"""Typed, validated configuration: frozen dataclasses, one file per setting under `configs/`.
+
+A config file is a Python module with `get_config() -> Config` (big_vision style); size or
+dataset variants import another config and override a few fields with `override`. Every field
+can be overridden from the command line as `section.field=value`; unknown keys and values of
+the wrong type are errors that name the key.
+
+    cfg = load_config("configs/tiny", overrides=["train.steps=20", "model.dtype=bfloat16"])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network sizes. `*_width` multiplies every channel count (1.0 = the paper's nets)."""
+
+    ppn_width: float = 1.0
+    marn_width: float = 1.0
+    d_em: int = 32  # per-pixel embedding channels of the ResNet18 branch
+    num_attention_maps: int = 8  # N; (d_em + 2) N = 272 channels into the pose block
+    variant: int = 4  # MARN ablation variant 1-4 (paper, Sec. ablation); 4 = production
+    dtype: str = "float32"  # compute dtype of all conv nets: float32 | bfloat16
+    depth_prior_m: float = 0.8  # PPN depth head: t_z = depth_prior_m * exp(raw)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the images come from. `dataset="synthetic"` generates the built-in set on first use."""
+
+    dataset: str = "synthetic"  # synthetic | lm | lmo | ycbv
+    root: str = "data/synthetic"  # BOP dataset folder (created for synthetic)
+    train_split: str = "train"
+    test_split: str = "test"
+    synthetic_scenes: int = 20  # train scenes generated on first use
+    synthetic_images_per_scene: int = 25
+    synthetic_test_scenes: int = 2
+    synthetic_max_objects: int = 3
+    synthetic_seed: int = 0
+    image_height: int = 480
+    image_width: int = 640
+    max_objects: int = 4  # padded object slots per image
+    num_workers: int = 2
+    augment: bool = True
+    occlusion_paste: bool = False  # pasted occluders (Occlusion setting)
+    max_eval_images: int = 50
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Inference-time structure: decode, crops and the refinement scan."""
+
+    iterations: int = 2  # 2 on LINEMOD, 4 on Occlusion / YCB-V
+    crop_size: int = 256  # H = W of the MARN crops
+    epsilon_px: float = 10.0  # projected-box padding of the real-image mask
+    conf_threshold: float = 0.3
+    nms_iou: float = 0.3
+    max_detections: int = 4
+    stop_gradient_render: bool = False  # DeepIM-style: no gradient through the render
+    stop_gradient_iterations: bool = False  # cut the gradient between refinement iterations
+    dc_scale_px: float = 10.0  # MARN centre head output unit, pixels
+    dt_z_scale_m: float = 0.05  # MARN depth head output unit, metres
+    max_dc_px: float = 64.0  # documented clamp of one update (Errors and bad input)
+    max_dt_z_m: float = 0.25
+    min_t_z_m: float = 0.05  # poses are kept in front of the camera
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth (paper)."""
+
+    alpha: float = 0.1
+    beta: float = 0.05
+    gamma: float = 0.1
+    kappa: float = 0.01
+    lambda_obj: float = 5.0  # L_conf weight on cells holding an object centre, early phase
+    lambda_noobj: float = 0.5
+    lambda_switch_epoch: int = 10  # from this epoch on both lambdas are 1
+    num_points: int = 10_000  # model points M for L_pose / L_ref
+    sym_chunk: int = 1024
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser, schedule and the bookkeeping of a run."""
+
+    seed: int = 0
+    batch_size: int = 8
+    epochs: int = 30
+    steps: int = 0  # if > 0, stop after this many steps (overrides epochs)
+    learning_rate: float = 1e-4
+    warmup_steps: int = 200
+    schedule: str = "cosine"  # cosine | constant
+    grad_clip_norm: float = 10.0
+    freeze_flow_epochs: int = 2  # FlowNetS frozen for the first epochs (paper)
+    marn_gt_fraction: float = 0.5  # share of MARN inputs from perturbed GT; rest from PPN poses
+    perturb_rot_deg_min: float = 5.0
+    perturb_rot_deg_max: float = 45.0
+    perturb_trans_frac_max: float = 1.0  # of the object diameter
+    train_iterations: int = 2  # refinement iterations unrolled in training
+    nan_policy: str = "skip"  # skip | stop: what a non-finite loss does
+    log_every: int = 10
+    eval_every: int = 500
+    checkpoint_every: int = 200
+    keep_checkpoints: int = 3
+    distributed: bool = False  # call jax.distributed.initialize() (multi-host)
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str = "synthetic"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+_CHOICES = {
+    "model.dtype": ("float32", "bfloat16"),
+    "model.variant": (1, 2, 3, 4),
+    "data.dataset": ("synthetic", "lm", "lmo", "ycbv"),
+    "train.schedule": ("cosine", "constant"),
+    "train.nan_policy": ("skip", "stop"),
+}
+
+
+class ConfigError(ValueError):
+    """A config key or value is wrong; the message names the key."""
+
+
+def override(cfg: Any, **changes: Any) -> Any:
+    """`dataclasses.replace` with nested keys: `override(cfg, **{"train.steps": 10})`."""
+    nested: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for key, value in changes.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            flat[head] = value
+    names = {f.name for f in dataclasses.fields(cfg)}
+    for head in list(nested) + list(flat):
+        if head not in names:
+            raise ConfigError(f"unknown config key {head!r} in {type(cfg).__name__}")
+    for head, sub in nested.items():
+        flat[head] = override(getattr(cfg, head), **sub)
+    return dataclasses.replace(cfg, **flat)
+
+
+def _coerce(key: str, text: str, tp: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{key}: expected a boolean, got {text!r}")
+    if tp is int:
+        try:
+            return int(text.replace("_", ""))
+        except ValueError:
+            raise ConfigError(f"{key}: expected an integer, got {text!r}") from None
+    if tp is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"{key}: expected a number, got {text!r}") from None
+    if tp is str:
+        return text
+    if origin in (tuple, list):
+        try:
+            values = json.loads(text)
+        except json.JSONDecodeError:
+            raise ConfigError(f"{key}: expected a JSON list, got {text!r}") from None
+        return tuple(values)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if text.lower() in ("none", "null"):
+            return None
+        return _coerce(key, text, args[0])
+    raise ConfigError(f"{key}: cannot parse values of type {tp}")
+
+
+def _field_type(cfg: Any, path: list[str], key: str) -> Any:
+    obj = cfg
+    for i, part in enumerate(path):
+        if not dataclasses.is_dataclass(obj):
+            raise ConfigError(f"unknown config key {key!r}")
+        hints = typing.get_type_hints(type(obj))
+        if part not in hints:
+            known = ", ".join(sorted(hints))
+            raise ConfigError(f"unknown config key {key!r} (known here: {known})")
+        if i == len(path) - 1:
+            return hints[part]
+        obj = getattr(obj, part)
+    raise ConfigError(f"unknown config key {key!r}")
+
+
+def validate(cfg: Config) -> Config:
+    """Type-check every field and the enumerated choices; returns `cfg`."""
+
+    def walk(obj: Any, prefix: str) -> None:
+        hints = typing.get_type_hints(type(obj))
+        for f in dataclasses.fields(obj):
+            key = f"{prefix}{f.name}"
+            value = getattr(obj, f.name)
+            tp = hints[f.name]
+            if dataclasses.is_dataclass(value):
+                walk(value, key + ".")
+                continue
+            ok = (
+                (tp is bool and isinstance(value, bool))
+                or (tp is int and isinstance(value, int) and not isinstance(value, bool))
+                or (tp is float and isinstance(value, int | float) and not isinstance(value, bool))
+                or (tp is str and isinstance(value, str))
+            )
+            if not ok:
+                raise ConfigError(f"{key}: expected {tp.__name__}, got {value!r}")
+            if key in _CHOICES and value not in _CHOICES[key]:
+                raise ConfigError(f"{key}: must be one of {_CHOICES[key]}, got {value!r}")
+
+    walk(cfg, "")
+    p = cfg.pipeline
+    if p.iterations < 0 or cfg.train.train_iterations < 0:
+        raise ConfigError("pipeline.iterations and train.train_iterations must be >= 0")
+    if p.crop_size % 64:
+        raise ConfigError(f"pipeline.crop_size must be a multiple of 64, got {p.crop_size}")
+    if not 0.0 <= cfg.train.marn_gt_fraction <= 1.0:
+        raise ConfigError("train.marn_gt_fraction must lie in [0, 1]")
+    if cfg.train.batch_size < 1:
+        raise ConfigError("train.batch_size must be >= 1")
+    return cfg
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
+    """Apply `section.field=value` strings, typed by the dataclass fields."""
+    changes = {}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        key = key.strip().lstrip("-")
+        if not sep:
+            raise ConfigError(f"override {item!r} is not of the form section.field=value")
+        tp = _field_type(cfg, key.split("."), key)
+        if dataclasses.is_dataclass(tp):
+            raise ConfigError(f"{key} is a section, set one of its fields")
+        changes[key] = _coerce(key, text, tp)
+    return validate(override(cfg, **changes))
+
+
+def resolve_config_path(name: str) -> Path:
+    """`configs/tiny`, `configs/tiny.py` or `tiny` -> the config file's path."""
+    candidates = [Path(name), Path(name + ".py"), Path("configs") / name, Path("configs") / (name + ".py")]
+    repo_configs = Path(__file__).resolve().parent.parent / "configs"
+    candidates += [repo_configs / Path(name).name, repo_configs / (Path(name).name + ".py")]
+    for c in candidates:
+        if c.is_file() and c.suffix == ".py":
+            return c
+    raise ConfigError(f"config {name!r} not found (looked for {', '.join(map(str, candidates[:4]))})")
+
+
+def load_config(name: str, overrides: list[str] | None = None) -> Config:
+    """Load `get_config()` from a config file and apply command-line overrides."""
+    path = resolve_config_path(name)
+    spec = importlib.util.spec_from_file_location(f"jaxpose_config_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ConfigError(f"{path}: defines no get_config()")
+    cfg = module.get_config()
+    if not isinstance(cfg, Config):
+        raise ConfigError(f"{path}: get_config() must return jaxpose.config.Config")
+    return apply_overrides(validate(cfg), overrides or [])
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """Inverse of `to_dict` (checkpoint metadata); unknown keys are errors."""
+    flat: dict[str, Any] = {}
+
+    def walk(d: dict[str, Any], prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, prefix + k + ".")
+            else:
+                flat[prefix + k] = tuple(v) if isinstance(v, list) else v
+
+    walk(data, "")
+    return validate(override(Config(), **flat))
