@@ -62,6 +62,7 @@ class PipelineConfig:
     iterations: int = 2  # 2 on LINEMOD, 4 on Occlusion / YCB-V
     crop_size: int = 256  # H = W of the MARN crops
     epsilon_px: float = 10.0  # projected-box padding of the real-image mask
+    mask_softness_px: float = 1.0  # logistic edge of that mask (0 = hard), gives pose gradients
     conf_threshold: float = 0.3
     nms_iou: float = 0.3
     max_detections: int = 4

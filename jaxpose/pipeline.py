@@ -1,0 +1,383 @@
+"""The whole estimator: PPN -> decode -> `lax.scan` of MARN refinements; `make_estimator`.
+
+One refinement iteration (paper, Sec. MARN), for every detection at its current pose (R, t):
+render the object into a crop x crop window centred on its projected centre (intrinsics
+`K_crop`), cut the real image at the same, sub-pixel place after masking it with the projected
+3D box padded by epsilon, run MARN on (render, real), and update the pose:
+c <- c + dc, t_z <- t_z + dt_z, R <- dR R, t_x, t_y by eq. 1. The number of iterations is
+static; gradients flow through every iteration, the render, the crop position and the initial
+pose back into PPN unless `pipeline.stop_gradient_render` / `stop_gradient_iterations` cut them.
+
+Variables are one pytree `{"ppn": {"params", "batch_stats"}, "marn": {...}}`. Every function
+here is pure and jit-safe; under jit nothing raises: invalid poses (non-finite, behind the
+camera) come back finite with `valid=False`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxpose import crops, decode, geometry
+from jaxpose.config import Config
+from jaxpose.models.marn import MARN
+from jaxpose.models.ppn import PPN
+from renderers import MeshBatch, render
+
+PPN_INPUT = 416  # YOLOv2 input side; grid S = PPN_INPUT / 32 = 13
+
+
+@struct.dataclass
+class ObjectSet:
+    """The objects of a dataset, padded and stacked so one jitted pipeline serves them all.
+
+    meshes: the renderer's MeshBatch (vertices, faces, colours, `points` (O, M, 3) m,
+      `diameter` (O,) m, `bbox_min`/`bbox_max` (O, 3) m).
+    symmetric: (O,) bool, objects scored with ADD-S / trained with L_pose,sym.
+    """
+
+    meshes: MeshBatch
+    symmetric: jax.Array
+
+    @property
+    def num_classes(self) -> int:
+        return int(self.symmetric.shape[0])
+
+    def box_corners(self) -> jax.Array:
+        """(O, 8, 3) corners of each model's 3D bounding box, metres."""
+        return geometry.box_corners(self.meshes.bbox_min, self.meshes.bbox_max)
+
+    @classmethod
+    def from_dataset(cls, dataset: Any, num_points: int, seed: int = 0) -> ObjectSet:
+        """Load, convert (mm -> m) and stack the models of a BopDataset, in `dataset.obj_ids` order."""
+        from renderers import load_mesh, stack_meshes
+
+        meshes = [load_mesh(dataset.model_path(o), units="mm") for o in dataset.obj_ids]
+        symmetric = [bool(dataset.models_info[o].symmetric) for o in dataset.obj_ids]
+        return cls(
+            meshes=stack_meshes(meshes, num_points=num_points, seed=seed),
+            symmetric=jnp.asarray(symmetric, bool),
+        )
+
+
+@struct.dataclass
+class Poses:
+    """What `estimate(images)` returns; D = pipeline.max_detections, T = iterations.
+
+    R (B, D, 3, 3), t (B, D, 3) metres: final poses in the input camera.
+    obj_idx (B, D) int32 index into the ObjectSet; score (B, D) PPN confidence;
+    valid (B, D) bool; R_iters (B, D, T + 1, 3, 3), t_iters (B, D, T + 1, 3): the PPN pose
+    (index 0) and the pose after each refinement iteration.
+    """
+
+    R: jax.Array
+    t: jax.Array
+    obj_idx: jax.Array
+    score: jax.Array
+    valid: jax.Array
+    R_iters: jax.Array
+    t_iters: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseModel:
+    """The two Flax modules of the method and the config that shapes them (static, hashable)."""
+
+    cfg: Config
+    num_classes: int
+
+    @property
+    def compute_dtype(self) -> Any:
+        return jnp.bfloat16 if self.cfg.model.dtype == "bfloat16" else jnp.float32
+
+    @property
+    def ppn(self) -> PPN:
+        m = self.cfg.model
+        return PPN(
+            num_classes=self.num_classes,
+            width=m.ppn_width,
+            dtype=self.compute_dtype,
+            depth_prior_m=m.depth_prior_m,
+        )
+
+    @property
+    def marn(self) -> MARN:
+        m, p = self.cfg.model, self.cfg.pipeline
+        return MARN(
+            width=m.marn_width,
+            d_em=m.d_em,
+            num_attention_maps=m.num_attention_maps,
+            variant=m.variant,
+            dtype=self.compute_dtype,
+            dc_scale_px=p.dc_scale_px,
+            dt_z_scale_m=p.dt_z_scale_m,
+        )
+
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        """Random variables of both nets: {"ppn": {...}, "marn": {...}}."""
+        k_ppn, k_marn = jax.random.split(key)
+        s = self.cfg.pipeline.crop_size
+        image = jnp.zeros((1, PPN_INPUT, PPN_INPUT, 3), jnp.float32)
+        crop = jnp.zeros((1, s, s, 3), jnp.float32)
+        return {
+            "ppn": dict(self.ppn.init(k_ppn, image, train=False)),
+            "marn": dict(self.marn.init(k_marn, crop, crop, train=False)),
+        }
+
+
+def _apply(module, variables, *args, train: bool):
+    """Apply a module; in training mode also return the updated batch statistics."""
+    if train and "batch_stats" in variables:
+        out, updates = module.apply(variables, *args, train=True, mutable=["batch_stats"])
+        return out, {**variables, "batch_stats": updates["batch_stats"]}
+    return module.apply(variables, *args, train=train), variables
+
+
+def prepare_ppn_input(images: jax.Array, K: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Resize (B, H, W, 3) images to 416 x 416 and scale K (B, 3, 3) accordingly.
+
+    `jax.image.resize` samples at pixel centres, the convention of
+    `geometry.intrinsics_for_resize`, so the 3D camera is unchanged.
+    """
+    b, h, w, _ = images.shape
+    resized = jax.image.resize(images, (b, PPN_INPUT, PPN_INPUT, 3), method="linear")
+    K_416 = geometry.intrinsics_for_resize(K, (h, w), (PPN_INPUT, PPN_INPUT))
+    return resized, K_416
+
+
+def sanitize_pose(R: jax.Array, t: jax.Array, min_t_z_m: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Replace non-finite or behind-camera poses by a finite placeholder; return a mask.
+
+    R (..., 3, 3), t (..., 3) -> (R, t, ok (...)): R = identity, t = (0, 0, 1 m) where not ok.
+    """
+    ok = jnp.all(jnp.isfinite(R), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), axis=-1)
+    ok = ok & (t[..., 2] > min_t_z_m)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
+    R = jnp.where(ok[..., None, None], R, eye)
+    t_default = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], t.dtype), t.shape)
+    t = jnp.where(ok[..., None], t, t_default)
+    return R, t, ok
+
+
+def bounded_update(
+    R: jax.Array, t: jax.Array, marn_out: dict[str, jax.Array], K: jax.Array, cfg: Config
+) -> tuple[jax.Array, jax.Array]:
+    """The MARN update rule with a documented clamp of one step.
+
+    |dc| <= pipeline.max_dc_px per axis, |dt_z| <= pipeline.max_dt_z_m and the new depth stays
+    >= pipeline.min_t_z_m, so a wild prediction cannot throw a pose behind the camera or to
+    infinity. Non-finite network outputs become the identity update.
+    """
+    p = cfg.pipeline
+    identity = jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32)
+    dq = marn_out["dq"].astype(jnp.float32)
+    dq = jnp.where(jnp.all(jnp.isfinite(dq), axis=-1, keepdims=True), dq, identity)
+    dc = jnp.nan_to_num(marn_out["dc_px"].astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    dt = jnp.nan_to_num(marn_out["dt_z_m"].astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    dc = jnp.clip(dc, -p.max_dc_px, p.max_dc_px)
+    dt = jnp.clip(dt, -p.max_dt_z_m, p.max_dt_z_m)
+    dt = jnp.maximum(dt, p.min_t_z_m - t[..., 2])
+    return geometry.marn_update(R, t, dq, dc, dt, K)
+
+
+@struct.dataclass
+class Refinement:
+    """Output of `refine`: N instances, T iterations.
+
+    R_iters (N, T + 1, 3, 3), t_iters (N, T + 1, 3): index 0 is the input pose.
+    attention (T, N, h, w, n) attention maps per iteration (zeros (T, N, 1, 1, 1) for variants
+    without attention); valid (N,) bool; marn_variables: MARN variables with updated batch
+    statistics (training mode).
+    """
+
+    R_iters: jax.Array
+    t_iters: jax.Array
+    attention: jax.Array
+    valid: jax.Array
+    marn_variables: Any
+
+
+def refine(
+    model: PoseModel,
+    marn_variables: Any,
+    objects: ObjectSet,
+    images: jax.Array,
+    K: jax.Array,
+    R0: jax.Array,
+    t0: jax.Array,
+    obj_idx: jax.Array,
+    iterations: int,
+    train: bool = False,
+) -> Refinement:
+    """Refine D poses per image with MARN, `iterations` times, in one `lax.scan`.
+
+    images (B, H, W, 3) float32 [0, 1] in the camera K (B, 3, 3); R0 (B, D, 3, 3), t0 (B, D, 3)
+    metres; obj_idx (B, D) int32. Returns a Refinement whose per-instance arrays are
+    flattened to N = B * D (row-major over (B, D)).
+    """
+    cfg = model.cfg
+    p = cfg.pipeline
+    b, d = obj_idx.shape
+    n = b * d
+    size = p.crop_size
+    meshes = objects.meshes
+    R0, t0, valid = sanitize_pose(R0, t0, p.min_t_z_m)
+    flat_idx = obj_idx.reshape(n)
+    bbox_min = meshes.bbox_min[obj_idx]
+    bbox_max = meshes.bbox_max[obj_idx]
+    K_inst = jnp.broadcast_to(K[:, None], (b, d, 3, 3))
+
+    # Real crops of all D instances of an image share that image (no copy per instance).
+    def cut(R, t):
+        def per_slot(R_s, t_s, bmin_s, bmax_s):
+            return crops.real_crop(
+                images, K, R_s, t_s, bmin_s, bmax_s, (size, size), p.epsilon_px, p.mask_softness_px
+            )
+
+        crop, K_crop, ok = jax.vmap(per_slot, in_axes=1, out_axes=1)(R, t, bbox_min, bbox_max)
+        return crop.reshape(n, size, size, 3), K_crop.reshape(n, 3, 3), ok.reshape(n)
+
+    def step(carry, _):
+        R, t, variables = carry  # R (B, D, 3, 3), t (B, D, 3)
+        if p.stop_gradient_iterations:
+            R, t = jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)
+        real, K_crop, in_view = cut(R, t)
+        rendered = render(
+            meshes,
+            flat_idx,
+            R.reshape(n, 3, 3),
+            t.reshape(n, 3),
+            K_crop,
+            height=size,
+            width=size,
+            stop_gradient=p.stop_gradient_render,
+        ).rgb
+        out, variables = _apply(model.marn, variables, rendered, real, train=train)
+        R_new, t_new = bounded_update(R, t, jax.tree.map(lambda x: x.reshape(b, d, *x.shape[1:]), out), K_inst, cfg)
+        R_new, t_new, ok = sanitize_pose(R_new, t_new, p.min_t_z_m)
+        attn = out.get("attention")
+        if attn is None:
+            attn = jnp.zeros((n, 1, 1, 1), jnp.float32)
+        return (R_new, t_new, variables), (R_new, t_new, attn.astype(jnp.float32), ok & in_view)
+
+    (_, _, marn_variables), (R_seq, t_seq, attn_seq, ok_seq) = jax.lax.scan(
+        step, (R0, t0, marn_variables), None, length=iterations
+    )
+    # (T, B, D, ...) -> (N, T + 1, ...)
+    R_iters = jnp.concatenate([R0[None], R_seq], axis=0).reshape(iterations + 1, n, 3, 3)
+    t_iters = jnp.concatenate([t0[None], t_seq], axis=0).reshape(iterations + 1, n, 3)
+    ok_all = valid.reshape(n) & jnp.all(ok_seq.reshape(iterations, n), axis=0)
+    return Refinement(
+        R_iters=jnp.moveaxis(R_iters, 0, 1),
+        t_iters=jnp.moveaxis(t_iters, 0, 1),
+        attention=attn_seq,
+        valid=ok_all,
+        marn_variables=marn_variables,
+    )
+
+
+def estimate_poses(
+    model: PoseModel,
+    variables: Any,
+    objects: ObjectSet,
+    images: jax.Array,
+    K: jax.Array,
+    iterations: int | None = None,
+) -> Poses:
+    """PPN + decode + refinement, inference mode. images (B, H, W, 3) float32 [0, 1], K (B, 3, 3)."""
+    cfg = model.cfg
+    p = cfg.pipeline
+    iterations = p.iterations if iterations is None else iterations
+    image_416, K_416 = prepare_ppn_input(images, K)
+    out = model.ppn.apply(variables["ppn"], image_416, train=False)
+    det = decode.decode(
+        out,
+        K_416,
+        objects.box_corners(),
+        max_detections=p.max_detections,
+        conf_threshold=p.conf_threshold,
+        nms_iou=p.nms_iou,
+    )
+    ref = refine(
+        model, variables["marn"], objects, images, K, det.R, det.t, det.class_idx, iterations
+    )
+    b, d = det.class_idx.shape
+    R_iters = ref.R_iters.reshape(b, d, iterations + 1, 3, 3)
+    t_iters = ref.t_iters.reshape(b, d, iterations + 1, 3)
+    return Poses(
+        R=R_iters[:, :, -1],
+        t=t_iters[:, :, -1],
+        obj_idx=det.class_idx,
+        score=det.score,
+        valid=det.valid & ref.valid.reshape(b, d),
+        R_iters=R_iters,
+        t_iters=t_iters,
+    )
+
+
+def _as_float_images(images: jax.Array) -> jax.Array:
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images.astype(jnp.float32)
+
+
+def check_images(images: Any, height: int | None = None, width: int | None = None) -> None:
+    """Raise a ValueError naming `images` unless it is (B, H, W, 3) uint8 or float."""
+    shape = tuple(getattr(images, "shape", ()))
+    dtype = getattr(images, "dtype", None)
+    if len(shape) != 4 or shape[-1] != 3:
+        raise ValueError(f"images: expected shape (B, H, W, 3) RGB, got {shape}")
+    if dtype is None or not (
+        jnp.issubdtype(dtype, jnp.floating) or jnp.dtype(dtype) == jnp.uint8
+    ):
+        raise ValueError(f"images: expected uint8 or float dtype, got {dtype}")
+    if height is not None and (shape[1], shape[2]) != (height, width):
+        raise ValueError(
+            f"images: expected {height} x {width} images (the camera's size), got {shape[1]} x {shape[2]}"
+        )
+
+
+def make_estimator(
+    variables: Any,
+    objects: ObjectSet,
+    camera: Any,
+    config: Config,
+    iterations: int | None = None,
+) -> Callable[[jax.Array], Poses]:
+    """Return `estimate(images) -> Poses`, a pure, already jitted function.
+
+    variables: {"ppn": ..., "marn": ...} (a checkpoint's params). objects: the ObjectSet the
+    nets were trained on. camera: K (3, 3) in pixels of the input images, or a dict with "K",
+    "height" and "width". images: (B, H, W, 3) uint8 or float32 in [0, 1].
+
+    The returned function also works inside the caller's own `jax.jit`, `jax.vmap` (over a
+    leading axis of images) and `jax.grad` (with respect to the images).
+    """
+    if isinstance(camera, dict):
+        K = np.asarray(camera["K"], np.float32)
+        height, width = camera.get("height"), camera.get("width")
+    else:
+        K, height, width = np.asarray(camera, np.float32), None, None
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"camera: expected a finite 3 x 3 intrinsics matrix, got shape {K.shape}")
+    model = PoseModel(cfg=config, num_classes=objects.num_classes)
+    iterations = config.pipeline.iterations if iterations is None else iterations
+    K = jnp.asarray(K)
+
+    @jax.jit
+    def _estimate(variables, objects, K, images):
+        images = _as_float_images(images)
+        K_b = jnp.broadcast_to(K, (images.shape[0], 3, 3))
+        return estimate_poses(model, variables, objects, images, K_b, iterations)
+
+    def estimate(images: jax.Array) -> Poses:
+        check_images(images, height, width)
+        return _estimate(variables, objects, K, images)
+
+    return estimate

@@ -1,0 +1,507 @@
+"""Joint training of PPN and MARN: `python -m jaxpose.train --config configs/<name> --workdir DIR`.
+
+The loop, top to bottom (Flax-examples style, no trainer framework):
+  load config -> data (generated on first use for the synthetic set) -> objects -> state ->
+  for each step: batch -> jitted `train_step` (sharded over all local devices) -> log ->
+  checkpoint -> evaluate.
+
+One step (paper, Sec. training): PPN on the 416 x 416 image gives the pose at each object's
+responsible cell (L_pose, ADD or ADD-S form) and the confidence grid (L_conf, lambda weights
+5 / 0.5 until `loss.lambda_switch_epoch`, then 1 / 1). MARN starts from a mix of perturbed
+ground-truth poses (5-45 deg, 0-1 diameter; share `train.marn_gt_fraction`, no gradient) and
+PPN's own poses (gradient flows through the render and the crops into PPN), refines them
+`train.train_iterations` times (L_ref on every iteration's pose, averaged), with L_orth on the
+attention maps. L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth, Adam with
+warm-up and cosine decay, gradient clipping, FlowNetS frozen for `train.freeze_flow_epochs`.
+
+Randomness is `fold_in(PRNGKey(seed), step)` and the loader's position is checkpointed, so a
+resumed run repeats exactly the batches and keys of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxpose import geometry, losses
+from jaxpose.config import Config, ConfigError, load_config, to_dict
+from jaxpose.data.targets import perturb_pose
+from jaxpose.pipeline import (
+    PPN_INPUT,
+    ObjectSet,
+    PoseModel,
+    prepare_ppn_input,
+    refine,
+    sanitize_pose,
+)
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a step changes: variables (params + batch stats), optimiser state, step."""
+
+    variables: Any
+    opt_state: Any
+    step: jax.Array
+
+
+def params_of(variables: Any) -> dict[str, Any]:
+    return {k: v["params"] for k, v in variables.items()}
+
+
+def with_params(variables: Any, params: dict[str, Any]) -> Any:
+    return {k: {**v, "params": params[k]} for k, v in variables.items()}
+
+
+def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
+    t = cfg.train
+    total = max(total_steps(cfg, steps_per_epoch), 1)
+    warmup = min(t.warmup_steps, max(total - 1, 0))
+    if t.schedule == "cosine":
+        schedule = optax.warmup_cosine_decay_schedule(
+            0.0, t.learning_rate, max(warmup, 1), max(total, warmup + 1), t.learning_rate * 0.01
+        )
+    else:
+        schedule = optax.join_schedules(
+            [optax.linear_schedule(0.0, t.learning_rate, max(warmup, 1)), optax.constant_schedule(t.learning_rate)],
+            [max(warmup, 1)],
+        )
+    return optax.chain(optax.clip_by_global_norm(t.grad_clip_norm), optax.adam(schedule))
+
+
+def total_steps(cfg: Config, steps_per_epoch: int) -> int:
+    return cfg.train.steps if cfg.train.steps > 0 else cfg.train.epochs * steps_per_epoch
+
+
+def create_train_state(model: PoseModel, optimizer: optax.GradientTransformation, key: jax.Array) -> TrainState:
+    variables = model.init(key)
+    return TrainState(
+        variables=variables,
+        opt_state=optimizer.init(params_of(variables)),
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+def ppn_pose_at_cells(
+    out: dict[str, jax.Array], K_416: jax.Array, t_gt: jax.Array, obj_idx: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """PPN's pose at the cell responsible for each ground-truth instance.
+
+    out: PPN outputs (B, S, S, C, ...); K_416 (B, 3, 3); t_gt (B, O, 3); obj_idx (B, O).
+    The responsible cell holds the projected object centre (row i = floor(c_y / cell),
+    col j = floor(c_x / cell), clipped to the grid), the convention of `data.targets`.
+    Returns R (B, O, 3, 3), t (B, O, 3) in the camera of K_416 (the input camera).
+    """
+    s = out["conf"].shape[1]
+    cell = PPN_INPUT / s
+    c_px, _ = geometry.center_from_translation(t_gt, K_416[:, None])
+    j = jnp.clip(jnp.floor(c_px[..., 0] / cell), 0, s - 1).astype(jnp.int32)
+    i = jnp.clip(jnp.floor(c_px[..., 1] / cell), 0, s - 1).astype(jnp.int32)
+    b = jnp.arange(t_gt.shape[0])[:, None]
+    quat = out["quat"][b, i, j, obj_idx].astype(jnp.float32)
+    offset = out["offset"][b, i, j, obj_idx].astype(jnp.float32)
+    t_z = out["t_z_m"][b, i, j, obj_idx].astype(jnp.float32)
+    center = jnp.stack([(j + offset[..., 0]) * cell, (i + offset[..., 1]) * cell], axis=-1)
+    R = geometry.quat_to_rotmat(quat)
+    t = geometry.translation_from_center(center, t_z, K_416[:, None])
+    return R, t
+
+
+def compute_losses(
+    model: PoseModel,
+    variables: Any,
+    objects: ObjectSet,
+    batch: dict[str, jax.Array],
+    key: jax.Array,
+    lambdas: jax.Array,
+    train: bool = True,
+) -> tuple[jax.Array, tuple[dict[str, jax.Array], Any]]:
+    """L_total of one batch and its terms; also the variables with updated batch statistics.
+
+    batch: image (B, H, W, 3) [0, 1], K (B, 3, 3), obj_idx (B, O), R (B, O, 3, 3), t (B, O, 3),
+    obj_valid (B, O), conf (B, S, S, C), cell_mask (B, S, S, C). lambdas: (lambda_obj,
+    lambda_noobj) as a traced (2,) array so the schedule does not recompile.
+    """
+    cfg = model.cfg
+    lc = cfg.loss
+    images, K = batch["image"], batch["K"]
+    obj_idx, valid = batch["obj_idx"], batch["obj_valid"]
+    R_gt, t_gt = batch["R"], batch["t"]
+    points = objects.meshes.points[obj_idx]  # (B, O, M, 3)
+    symmetric = objects.symmetric[obj_idx]
+    diameter = objects.meshes.diameter[obj_idx]
+
+    image_416, K_416 = prepare_ppn_input(images, K)
+    out, ppn_vars = _apply_train(model.ppn, variables["ppn"], image_416, train)
+    R_ppn, t_ppn = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
+    L_pose = losses.pose_loss_auto(R_ppn, t_ppn, R_gt, t_gt, points, symmetric, mask=valid, chunk=lc.sym_chunk)
+    L_conf = losses.conf_loss(
+        out["conf"].astype(jnp.float32), batch["conf"], batch["cell_mask"], lambda_obj=lambdas[0], lambda_noobj=lambdas[1]
+    )
+
+    k_perturb, k_mix = jax.random.split(key)
+    t_cfg = cfg.train
+    R_pert, t_pert = perturb_pose(
+        k_perturb,
+        R_gt,
+        t_gt,
+        diameter,
+        rot_range_deg=(t_cfg.perturb_rot_deg_min, t_cfg.perturb_rot_deg_max),
+        trans_range_frac=(0.0, t_cfg.perturb_trans_frac_max),
+    )
+    use_gt = jax.random.bernoulli(k_mix, t_cfg.marn_gt_fraction, obj_idx.shape)
+    R0 = jnp.where(use_gt[..., None, None], jax.lax.stop_gradient(R_pert), R_ppn)
+    t0 = jnp.where(use_gt[..., None], jax.lax.stop_gradient(t_pert), t_ppn)
+    R0, t0, ok0 = sanitize_pose(R0, t0, cfg.pipeline.min_t_z_m)
+
+    iters = t_cfg.train_iterations
+    terms = {"L_pose": L_pose, "L_conf": L_conf}
+    marn_vars = variables["marn"]
+    if iters > 0:
+        ref = refine(model, marn_vars, objects, images, K, R0, t0, obj_idx, iters, train=train)
+        marn_vars = ref.marn_variables
+        n = obj_idx.size
+        mask = (valid & ok0).reshape(n)
+        pts = points.reshape(n, *points.shape[2:])
+        sym = symmetric.reshape(n)
+        R_g, t_g = R_gt.reshape(n, 3, 3), t_gt.reshape(n, 3)
+        L_ref = jnp.mean(
+            jnp.stack(
+                [
+                    losses.pose_loss_auto(ref.R_iters[:, k], ref.t_iters[:, k], R_g, t_g, pts, sym, mask=mask, chunk=lc.sym_chunk)
+                    for k in range(1, iters + 1)
+                ]
+            )
+        )
+        L_orth = losses.orth_loss(ref.attention, mask=jnp.broadcast_to(mask, (iters, n)))
+        terms.update(L_ref=L_ref, L_orth=L_orth)
+    else:
+        terms.update(L_ref=jnp.zeros(()), L_orth=jnp.zeros(()))
+    total, terms = losses.total_loss(terms, alpha=lc.alpha, beta=lc.beta, gamma=lc.gamma, kappa=lc.kappa)
+    return total, (terms, {"ppn": ppn_vars, "marn": marn_vars})
+
+
+def _apply_train(module, variables, x, train):
+    if train and "batch_stats" in variables:
+        out, upd = module.apply(variables, x, train=True, mutable=["batch_stats"])
+        return out, {**variables, "batch_stats": upd["batch_stats"]}
+    return module.apply(variables, x, train=train), variables
+
+
+def make_train_step(model: PoseModel, optimizer: optax.GradientTransformation, seed: int):
+    """The pure step: (state, objects, batch, lambdas, flow_trainable) -> (state, metrics).
+
+    A non-finite loss or gradient leaves parameters and optimiser state untouched; the metrics
+    report it (`finite`), and the host applies `train.nan_policy`.
+    """
+
+    def train_step(state: TrainState, objects: ObjectSet, batch, lambdas, flow_trainable):
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), state.step)
+
+        def loss_fn(params):
+            return compute_losses(model, with_params(state.variables, params), objects, batch, key, lambdas)
+
+        (total, (terms, new_vars)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params_of(state.variables))
+        if "flownet" in grads["marn"]:
+            grads["marn"]["flownet"] = jax.tree.map(lambda g: g * flow_trainable, grads["marn"]["flownet"])
+        grad_norm = optax.global_norm(grads)
+        finite = jnp.isfinite(total) & jnp.isfinite(grad_norm)
+        updates, opt_state = optimizer.update(grads, state.opt_state, params_of(state.variables))
+        params = optax.apply_updates(params_of(state.variables), updates)
+        new_state = TrainState(variables=with_params(new_vars, params), opt_state=opt_state, step=state.step + 1)
+        # keep the old state on a bad step (but count it, so the next step draws new keys)
+        kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), new_state, state)
+        kept = kept.replace(step=state.step + 1)
+        metrics = {**terms, "L_total": total, "grad_norm": grad_norm, "finite": finite}
+        return kept, metrics
+
+    return train_step
+
+
+# ---------------------------------------------------------------------------------------------
+# Host side: data, sharding, checkpoints, logging.
+
+
+def make_mesh() -> Mesh:
+    return Mesh(np.array(jax.devices()), ("data",))
+
+
+def shard_batch(mesh: Mesh, batch: dict[str, np.ndarray]) -> dict[str, jax.Array]:
+    """Put a host batch on the devices, split along the batch axis (multi-host aware)."""
+    sharding = NamedSharding(mesh, PartitionSpec("data"))
+    if jax.process_count() == 1:
+        return jax.device_put(batch, sharding)
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, x), batch)
+
+
+def replicate(mesh: Mesh, tree: Any) -> Any:
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+BATCH_KEYS = ("image", "K", "obj_idx", "R", "t", "obj_valid", "conf", "cell_mask")
+
+
+def device_batch(batch: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The arrays of a loader batch that the step uses, with the dtypes it expects."""
+    out = {k: np.asarray(batch[k]) for k in BATCH_KEYS}
+    for k in ("image", "K", "R", "t", "conf"):
+        out[k] = out[k].astype(np.float32)
+    out["obj_idx"] = out["obj_idx"].astype(np.int32)
+    out["obj_valid"] = out["obj_valid"].astype(bool)
+    out["cell_mask"] = out["cell_mask"].astype(bool)
+    return out
+
+
+def lambdas_for_epoch(cfg: Config, epoch: int) -> np.ndarray:
+    if epoch >= cfg.loss.lambda_switch_epoch:
+        return np.array([1.0, 1.0], np.float32)
+    return np.array([cfg.loss.lambda_obj, cfg.loss.lambda_noobj], np.float32)
+
+
+class CheckpointIO:
+    """orbax CheckpointManager: keep N, atomic (written to a temporary folder, then renamed)."""
+
+    def __init__(self, directory: Path, keep: int):
+        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+        self.manager = ocp.CheckpointManager(directory.resolve(), options=opts)
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, state: TrainState, meta: dict[str, Any]) -> None:
+        self.manager.save(
+            step,
+            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
+        self.manager.wait_until_finished()
+
+    def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict[str, Any]]:
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        try:
+            restored = self.manager.restore(
+                step,
+                args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+            )
+        except Exception as e:  # orbax raises many types; name the checkpoint and the cause
+            raise RuntimeError(
+                f"cannot restore checkpoint step {step} from {self.manager.directory}: {e}"
+            ) from e
+        return restored.state, restored.meta
+
+
+def check_workdir(workdir: Path) -> None:
+    """Fail before training if the workdir cannot be written (permissions, full disk)."""
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+        probe = workdir / ".write_probe"
+        probe.write_bytes(b"\0" * 1024 * 1024)
+        probe.unlink()
+    except OSError as e:
+        raise SystemExit(f"workdir {workdir} is not writable: {e}") from e
+    free = shutil.disk_usage(workdir).free
+    if free < 200 * 1024 * 1024:
+        raise SystemExit(f"workdir {workdir}: only {free / 2**20:.0f} MiB free, need >= 200 MiB")
+
+
+class Logger:
+    """Scalars to `metrics.jsonl` and TensorBoard event files (tensorboardX)."""
+
+    def __init__(self, workdir: Path):
+        self.path = workdir / "metrics.jsonl"
+        try:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(str(workdir / "tensorboard"))
+        except ImportError:  # optional: the JSONL log is the record
+            self.tb = None
+
+    def write(self, step: int, scalars: dict[str, float], prefix: str = "train") -> None:
+        row = {"step": step, "split": prefix, **{k: float(v) for k, v in scalars.items()}}
+        with self.path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self.tb is not None:
+            for k, v in scalars.items():
+                self.tb.add_scalar(f"{prefix}/{k}", float(v), step)
+            self.tb.flush()
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def build_datasets(cfg: Config):
+    """Train and held-out datasets of the config; the synthetic set is generated if missing."""
+    from jaxpose.data import bop
+
+    d = cfg.data
+    root = Path(d.root)
+    if d.dataset == "synthetic":
+        from jaxpose.data import synthetic
+
+        synthetic.ensure_dataset(
+            root,
+            num_scenes=d.synthetic_scenes,
+            images_per_scene=d.synthetic_images_per_scene,
+            num_test_scenes=d.synthetic_test_scenes,
+            max_objects=d.synthetic_max_objects,
+            seed=d.synthetic_seed,
+            height=d.image_height,
+            width=d.image_width,
+        )
+        preset = None
+    else:
+        preset = d.dataset
+    if not root.is_dir():
+        raise SystemExit(f"data.root {root} is not a folder (dataset {d.dataset!r})")
+    train_ds = bop.BopDataset(root, split=d.train_split, preset=preset)
+    test_ds = bop.BopDataset(root, split=d.test_split, preset=preset)
+    return train_ds, test_ds
+
+
+def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -> dict[str, Any]:
+    """Train per `cfg`, checkpointing and logging under `workdir`; returns the final metrics."""
+    from jaxpose.data.loader import Loader
+    from jaxpose.evaluate import evaluate_dataset
+
+    workdir = Path(workdir)
+    check_workdir(workdir)
+    if cfg.train.distributed:
+        jax.distributed.initialize()
+    (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+
+    train_ds, test_ds = build_datasets(cfg)
+    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    mesh = make_mesh()
+    n_dev, n_proc = len(jax.devices()), jax.process_count()
+    if cfg.train.batch_size % n_dev:
+        raise SystemExit(f"train.batch_size={cfg.train.batch_size} must be a multiple of the {n_dev} devices")
+    loader = Loader(
+        train_ds,
+        batch_size=cfg.train.batch_size // n_proc,
+        num_classes=objects.num_classes,
+        max_objects=cfg.data.max_objects,
+        seed=cfg.train.seed + jax.process_index(),
+        shuffle=True,
+        augment=make_augment(cfg),
+        num_workers=cfg.data.num_workers,
+    )
+    steps_per_epoch = max(len(loader), 1)
+    n_steps = total_steps(cfg, steps_per_epoch)
+    optimizer = make_optimizer(cfg, steps_per_epoch)
+    state = create_train_state(model, optimizer, jax.random.PRNGKey(cfg.train.seed))
+
+    ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
+    start = 0
+    if resume and ckpt.latest_step() is not None:
+        state, meta = ckpt.restore(ckpt.latest_step(), state)
+        loader.restore(meta["loader"])
+        start = int(state.step)
+        print(f"resumed from step {start} ({workdir / 'checkpoints'})", flush=True)
+    elif ckpt.latest_step() is not None and not resume:
+        raise SystemExit(f"{workdir} already holds checkpoints: pass --resume or use a new --workdir")
+
+    objects_d = replicate(mesh, objects)
+    state = replicate(mesh, state)
+    step_fn = jax.jit(make_train_step(model, optimizer, cfg.train.seed), donate_argnums=(0,))
+    logger = Logger(workdir)
+    progress = _progress(cfg, start, n_steps)
+    last_eval: dict[str, Any] = {}
+    window_t, window_n = time.perf_counter(), 0
+    it = iter(loader)
+    step = start
+    while step < n_steps:
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(loader)
+            continue
+        epoch = step // steps_per_epoch
+        flow_on = np.float32(epoch >= cfg.train.freeze_flow_epochs)
+        state, metrics = step_fn(
+            state, objects_d, shard_batch(mesh, device_batch(batch)), lambdas_for_epoch(cfg, epoch), flow_on
+        )
+        step += 1
+        window_n += cfg.train.batch_size
+        if not bool(metrics["finite"]):
+            msg = f"step {step}: non-finite loss or gradient (L_total={float(metrics['L_total'])})"
+            if cfg.train.nan_policy == "stop":
+                raise FloatingPointError(msg + "; parameters left unchanged, stopping (train.nan_policy=stop)")
+            print(msg + "; step skipped, parameters unchanged (train.nan_policy=skip)", file=sys.stderr)
+        if step % cfg.train.log_every == 0 or step == n_steps:
+            elapsed = time.perf_counter() - window_t
+            scalars = {k: float(v) for k, v in metrics.items()}
+            scalars["images_per_s"] = window_n / max(elapsed, 1e-9)
+            scalars["epoch"] = epoch
+            logger.write(step, scalars)
+            progress.set_postfix(
+                {k: f"{scalars[k]:.4f}" for k in ("L_total", "L_pose", "L_conf", "L_ref", "L_orth")}
+                | {"img/s": f"{scalars['images_per_s']:.1f}"}
+            )
+            window_t, window_n = time.perf_counter(), 0
+        progress.update(1)
+        if step % cfg.train.checkpoint_every == 0 or step == n_steps:
+            ckpt.save(step, jax.device_get(state), {"loader": loader.state(), "config": to_dict(cfg)})
+        if step % cfg.train.eval_every == 0 or step == n_steps:
+            last_eval = evaluate_dataset(
+                model, jax.device_get(state.variables), objects, test_ds, max_images=cfg.data.max_eval_images
+            )
+            logger.write(step, last_eval["summary"], prefix="eval")
+            print(last_eval["text"], flush=True)
+    progress.close()
+    logger.close()
+    return {"step": step, "eval": last_eval}
+
+
+def make_augment(cfg: Config):
+    if not cfg.data.augment:
+        return None
+    from jaxpose.data.augment import Augmenter
+
+    return Augmenter(occlusion_paste=cfg.data.occlusion_paste)
+
+
+def _progress(cfg: Config, start: int, total: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, disable=not cfg.train.progress, desc="train", dynamic_ncols=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m jaxpose.train",
+        description="Train PPN + MARN jointly. Overrides: section.field=value, e.g. train.steps=100.",
+    )
+    parser.add_argument("--config", default="configs/synthetic", help="config file (configs/<name>)")
+    parser.add_argument("--workdir", default=None, help="run folder (default runs/<config name>)")
+    parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    parser.add_argument("overrides", nargs="*", help="section.field=value")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as e:
+        parser.error(str(e))
+    workdir = Path(args.workdir or f"runs/{cfg.name}")
+    result = train_and_evaluate(cfg, workdir, resume=args.resume)
+    print(json.dumps({"step": result["step"], **result["eval"].get("summary", {})}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
