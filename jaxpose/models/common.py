@@ -1,0 +1,98 @@
+"""Shared building blocks of the convolutional nets: channel scaling, padded convs, batch norm.
+
+Every net in `jaxpose.models` is NHWC, keeps its parameters in float32 and computes in `dtype`
+(float32 by default, bfloat16 as an option). Convolutions use explicit symmetric padding
+`(k - 1) // 2` like the PyTorch / darknet references, not "SAME" (which pads asymmetrically on
+even sizes for strided convs and would break weight compatibility).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+# torch's default for FlowNetS (kaiming_normal_) and torchvision ResNet (fan_out there).
+KAIMING_NORMAL = nn.initializers.kaiming_normal()
+
+
+def scaled(channels: int, width: float, multiple: int = 1) -> int:
+    """Channel count `channels * width`, rounded, at least `multiple`, a multiple of `multiple`."""
+    if width <= 0:
+        raise ValueError(f"width must be > 0, got {width}")
+    n = int(round(channels * width / multiple)) * multiple
+    return max(multiple, n)
+
+
+def conv(
+    features: int,
+    kernel: int,
+    stride: int = 1,
+    *,
+    use_bias: bool,
+    dtype: Dtype,
+    name: str,
+    kernel_init: Any = KAIMING_NORMAL,
+) -> nn.Conv:
+    """A k x k conv with torch-style symmetric padding (k - 1) // 2 and float32 params."""
+    pad = (kernel - 1) // 2
+    return nn.Conv(
+        features,
+        (kernel, kernel),
+        strides=(stride, stride),
+        padding=((pad, pad), (pad, pad)),
+        use_bias=use_bias,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        kernel_init=kernel_init,
+        name=name,
+    )
+
+
+def batch_norm(train: bool, *, epsilon: float, momentum: float, dtype: Dtype, name: str):
+    """Flax batch norm over the channel axis; running stats live in the `batch_stats` collection.
+
+    `momentum` is Flax's (keep-fraction): torch's momentum 0.1 is Flax's 0.9.
+    """
+    return nn.BatchNorm(
+        use_running_average=not train,
+        momentum=momentum,
+        epsilon=epsilon,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        name=name,
+    )
+
+
+def max_pool_torch(x: jax.Array, window: int, stride: int, pad: int) -> jax.Array:
+    """torch `MaxPool2d(window, stride, pad)`: padding counts as -inf, floor output size."""
+    return nn.max_pool(
+        x, (window, window), strides=(stride, stride), padding=((pad, pad), (pad, pad))
+    )
+
+
+def resize_bilinear(x: jax.Array, hw: tuple[int, int]) -> jax.Array:
+    """Bilinear resize of (B, H, W, C) to (B, h, w, C), half-pixel centres.
+
+    For up-sampling this equals torch `F.interpolate(mode="bilinear", align_corners=False)`.
+    """
+    b, _, _, c = x.shape
+    return jax.image.resize(x, (b, hw[0], hw[1], c), method="bilinear").astype(x.dtype)
+
+
+def check_images(x: Any, name: str, *, min_hw: int = 1, multiple: int = 1) -> None:
+    """Raise a ValueError naming `name` unless x is (B, H, W, 3) floating with H, W ok."""
+    shape = getattr(x, "shape", None)
+    if shape is None or len(shape) != 4 or shape[-1] != 3:
+        raise ValueError(f"{name} must be (B, H, W, 3) RGB in [0, 1], got shape {shape}")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        raise ValueError(f"{name} must be a floating array in [0, 1], got dtype {x.dtype}")
+    h, w = shape[1], shape[2]
+    if h < min_hw or w < min_hw or h % multiple or w % multiple:
+        raise ValueError(
+            f"{name} height and width must be >= {min_hw} and multiples of {multiple}, "
+            f"got {h} x {w}"
+        )
