@@ -433,7 +433,7 @@ def intrinsics_for_resize(
     """
     K = _float(K)
     _check_last("K", K, (3, 3))
-    in_hw, out_hw = _hw(in_hw, "in_hw"), _hw(out_hw, "out_hw")
+    in_hw, out_hw = _broadcast_batch((_hw(in_hw, "in_hw"), 1), (_hw(out_hw, "out_hw"), 1))
     s = (out_hw / in_hw).astype(K.dtype)  # (..., 2) as (s_y, s_x)
     s_y, s_x = s[..., 0], s[..., 1]
     s_x, s_y, K = _broadcast_batch((s_x, 0), (s_y, 0), (K, 2))
