@@ -1,0 +1,272 @@
+"""BOP reader: round trip through SceneWriter, models_info units, presets, and bad input."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from jaxpose.data import bop, objects
+
+K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+H, W = 48, 64
+
+
+def _rect_mask(x0, y0, x1, y1):
+    m = np.zeros((H, W), bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+def make_dataset(root, split="train"):
+    """Two scenes: scene 0 with images 0 (objects 1 and 7) and 3 (object 2); scene 1 with one
+    image (object 8). Masks are rectangles; returns what was written, keyed by (scene, im)."""
+    objects.write_models(root / "models")
+    rng = np.random.default_rng(0)
+    written = {}
+    layout = {0: {0: [1, 7], 3: [2]}, 1: {5: [8]}}
+    for scene_id, images in layout.items():
+        with bop.SceneWriter(root / split, scene_id) as w:
+            for im_id, obj_ids in images.items():
+                n = len(obj_ids)
+                R = Rotation.random(n, random_state=int(rng.integers(1000))).as_matrix()
+                t = np.column_stack([rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(0.4, 1.0, n)])
+                full = np.stack([_rect_mask(5 + 10 * g, 5, 30 + 10 * g, 40) for g in range(n)])
+                visib = full.copy()
+                if n > 1:
+                    visib[0] &= ~full[1]
+                rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+                depth = np.where(full.any(0), 0.5, 0.0)
+                w.add(im_id, rgb, K_LM, obj_ids, R, t, full, visib, depth)
+                written[(scene_id, im_id)] = dict(rgb=rgb, R=R, t=t, obj_ids=obj_ids, full=full,
+                                                  visib=visib)  # fmt: skip
+    return written
+
+
+@pytest.fixture
+def dataset_dir(tmp_path):
+    written = make_dataset(tmp_path)
+    return tmp_path, written
+
+
+def test_round_trip_poses_intrinsics_masks(dataset_dir):
+    root, written = dataset_dir
+    ds = bop.BopDataset(root, split="train")
+    assert len(ds) == 3
+    assert ds.image_ids() == [(0, 0), (0, 3), (1, 5)]
+    assert ds.obj_ids == tuple(range(1, 9))
+    for i, key in enumerate(ds.image_ids()):
+        s, w = ds[i], written[key]
+        assert (s.scene_id, s.im_id) == key
+        np.testing.assert_array_equal(s.rgb, w["rgb"])
+        assert s.K.dtype == np.float32
+        np.testing.assert_allclose(s.K, K_LM, rtol=1e-7)
+        inst = s.instances
+        np.testing.assert_array_equal(inst.obj_id, w["obj_ids"])
+        np.testing.assert_allclose(inst.R, w["R"], atol=1e-7)
+        np.testing.assert_allclose(inst.t, w["t"], atol=1e-7)  # metres, from mm in the file
+        np.testing.assert_array_equal(inst.mask_visib, w["visib"])
+        expect_fract = w["visib"].sum((1, 2)) / w["full"].sum((1, 2))
+        np.testing.assert_allclose(inst.visib_fract, expect_fract, rtol=1e-6)
+        for g in range(len(inst)):
+            ys, xs = np.nonzero(w["visib"][g])
+            box = [xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1]
+            np.testing.assert_array_equal(inst.bbox_visib[g], box)
+    # The file itself holds millimetres and row-wise rotations (BOP format).
+    gt = json.loads((root / "train/000000/scene_gt.json").read_text())
+    w = written[(0, 0)]
+    np.testing.assert_allclose(gt["0"][1]["cam_t_m2c"], w["t"][1] * 1000, rtol=1e-9)
+    np.testing.assert_allclose(np.reshape(gt["0"][1]["cam_R_m2c"], (3, 3)), w["R"][1], atol=1e-7)
+    info = json.loads((root / "train/000000/scene_gt_info.json").read_text())
+    assert info["0"][0]["px_count_all"] == w["full"][0].sum()
+    assert info["0"][0]["bbox_obj"] == [5, 5, 25, 35]
+
+
+def test_canonical_pose_is_what_the_reader_returns(dataset_dir):
+    root, written = dataset_dir
+    s = bop.BopDataset(root, split="train")[0]
+    w = written[(0, 0)]
+    R_c, t_c = bop.canonical_pose(w["R"][0], w["t"][0])
+    np.testing.assert_array_equal(s.instances.R[0], R_c)
+    np.testing.assert_array_equal(s.instances.t[0], t_c)
+
+
+def test_models_info_in_metres_and_symmetries(dataset_dir):
+    root, _ = dataset_dir
+    ds = bop.BopDataset(root, split="train")
+    raw = json.loads((root / "models/models_info.json").read_text())
+    for obj in ds.objects:
+        r = raw[str(obj.obj_id)]
+        assert obj.diameter_m == pytest.approx(r["diameter"] / 1000)
+        np.testing.assert_allclose(obj.bbox_min_m, [r["min_x"] / 1e3, r["min_y"] / 1e3,
+                                                    r["min_z"] / 1e3], rtol=1e-6)  # fmt: skip
+        np.testing.assert_allclose(obj.bbox_size_m, [r["size_x"] / 1e3, r["size_y"] / 1e3,
+                                                     r["size_z"] / 1e3], rtol=1e-6)  # fmt: skip
+    by_name = {o.obj_id: o for o in ds.objects}
+    assert [o for o in by_name if by_name[o].symmetric] == [7, 8]
+    box = by_name[8]
+    assert box.symmetries_discrete.shape == (1, 4, 4)
+    np.testing.assert_allclose(box.symmetries_discrete[0], np.diag([-1, -1, 1, 1]))
+    bowl = by_name[7]
+    assert len(bowl.symmetries_continuous) == 1
+    np.testing.assert_allclose(bowl.symmetries_continuous[0][0], [0, 0, 1])
+    # Discrete symmetry translations are converted to metres.
+    raw["8"]["symmetries_discrete"] = [[-1, 0, 0, 10, 0, -1, 0, 20, 0, 0, 1, 30, 0, 0, 0, 1]]
+    (root / "models/models_info.json").write_text(json.dumps(raw))
+    info = bop.load_models_info(root / "models/models_info.json")
+    np.testing.assert_allclose(info[8].symmetries_discrete[0][:3, 3], [0.01, 0.02, 0.03])
+    assert ds.model_path(3).name == "obj_000003.ply"
+
+
+def test_obj_ids_preset_and_targets_select(dataset_dir):
+    root, _ = dataset_dir
+    ds = bop.BopDataset(root, split="train", obj_ids=[7, 2])
+    assert ds.image_ids() == [(0, 0), (0, 3)]
+    assert list(ds[0].instances.obj_id) == [7]
+    assert list(ds[0].instances.gt_idx) == [1]  # mask file index is the scene_gt position
+    assert ds.obj_index(2) == 1
+    ds = bop.BopDataset(root, split="train", preset="synthetic")
+    assert [o.name for o in ds.objects][:3] == ["lblock", "mug", "drill"]
+    targets = [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1},
+               {"scene_id": 1, "im_id": 5, "obj_id": 8, "inst_count": 1}]  # fmt: skip
+    (root / "targets.json").write_text(json.dumps(targets))
+    ds = bop.BopDataset(root, split="train", targets_file="targets.json")
+    assert ds.image_ids() == [(0, 0), (1, 5)]
+    assert list(ds[0].instances.obj_id) == [1]
+    targets.append({"scene_id": 4, "im_id": 0, "obj_id": 1, "inst_count": 1})
+    (root / "targets.json").write_text(json.dumps(targets))
+    with pytest.raises(bop.BopFormatError, match="scene 4 image 0"):
+        bop.BopDataset(root, split="train", targets_file="targets.json")
+
+
+def test_presets_match_references():
+    lm, lmo, ycbv = bop.PRESETS["lm"], bop.PRESETS["lmo"], bop.PRESETS["ycbv"]
+    assert len(lm.obj_ids) == 13 and 3 not in lm.obj_ids and 7 not in lm.obj_ids
+    assert lm.symmetric_ids == (10, 11) and lm.names[10] == "eggbox" and lm.names[11] == "glue"
+    assert lmo.obj_ids == (1, 5, 6, 8, 9, 10, 11, 12)
+    assert ycbv.obj_ids == tuple(range(1, 22))
+    assert ycbv.symmetric_ids == (1, 13, 14, 16, 18, 19, 20, 21)
+    assert ycbv.names[21] == "061_foam_brick"
+
+
+def test_lazy_listing_and_missing_image(dataset_dir):
+    root, _ = dataset_dir
+    (root / "train/000000/rgb/000000.png").unlink()
+    (root / "train/000001/scene_camera.json").unlink()
+    ds = bop.BopDataset(root, split="train")  # lists without images or cameras
+    assert len(ds) == 3
+    with pytest.raises(FileNotFoundError, match=r"000000\.png.*scene 0 image 0"):
+        ds[0]
+    with pytest.raises(FileNotFoundError, match=r"scene_camera\.json.*scene 1"):
+        ds[2]
+    assert ds[1].im_id == 3  # the other image of scene 0 is unaffected
+
+
+def test_missing_json_files(dataset_dir):
+    root, _ = dataset_dir
+    (root / "train/000000/scene_gt_info.json").unlink()
+    ds = bop.BopDataset(root, split="train")
+    with pytest.raises(FileNotFoundError, match=r"scene_gt_info\.json.*scene 0"):
+        ds[0]
+    (root / "train/000001/scene_gt.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"000001.scene_gt\.json.*scene 1"):
+        bop.BopDataset(root, split="train")
+    (root / "models/models_info.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"models_info\.json"):
+        bop.BopDataset(root, split="train")
+
+
+def test_missing_mask(dataset_dir):
+    root, _ = dataset_dir
+    (root / "train/000000/mask_visib/000000_000001.png").unlink()
+    ds = bop.BopDataset(root, split="train")
+    with pytest.raises(FileNotFoundError, match=r"000000_000001\.png.*scene 0 image 0"):
+        ds[0]
+    assert bop.BopDataset(root, split="train", load_masks=False)[0].instances.mask_visib is None
+
+
+@pytest.mark.parametrize(
+    "cam_K, pattern",
+    [
+        ([572.4, 0, 325.3, 0, 573.6, 242.0, 0, 0], "expected 9 numbers, got 8"),
+        ("572.4 0 325.3", "expected 9 numbers"),
+        ([572.4, 0, 325.3, 0, 573.6, 242.0, 0, 0, "x"], "expected 9 numbers"),
+        ([-5, 0, 325.3, 0, 573.6, 242.0, 0, 0, 1], "not an intrinsics matrix"),
+        ([572.4, 0, 325.3, 0, 573.6, 242.0, 0, 0, float("nan")], "non-finite"),
+    ],
+)
+def test_malformed_cam_K(dataset_dir, cam_K, pattern):
+    root, _ = dataset_dir
+    path = root / "train/000000/scene_camera.json"
+    cam = json.loads(path.read_text())
+    cam["3"]["cam_K"] = cam_K
+    path.write_text(json.dumps(cam))
+    ds = bop.BopDataset(root, split="train")
+    ds[0]  # image 0 is fine
+    with pytest.raises(bop.BopFormatError, match=f"scene 0 image 3 cam_K: {pattern}"):
+        ds[1]
+
+
+def test_unknown_object_id(dataset_dir):
+    root, _ = dataset_dir
+    path = root / "train/000001/scene_gt.json"
+    gt = json.loads(path.read_text())
+    gt["5"][0]["obj_id"] = 99
+    path.write_text(json.dumps(gt))
+    with pytest.raises(bop.BopFormatError, match="scene 1 image 5 instance 0: unknown obj_id 99"):
+        bop.BopDataset(root, split="train")
+    gt["5"][0]["obj_id"] = 8
+    path.write_text(json.dumps(gt))
+    with pytest.raises(ValueError, match="obj_ids: object 42 is not in .*models_info.json"):
+        bop.BopDataset(root, split="train", obj_ids=[1, 42])
+    ds = bop.BopDataset(root, split="train", obj_ids=[1])
+    with pytest.raises(ValueError, match="obj_id 42 is not in"):
+        ds.model_path(42)
+    with pytest.raises(ValueError, match="obj_id 3 is not one of"):
+        ds.obj_index(3)
+
+
+@pytest.mark.parametrize(
+    "mutate, pattern",
+    [
+        (lambda e: e.pop("cam_R_m2c"), "image 5 instance 0: missing key 'cam_R_m2c'"),
+        (lambda e: e.update(cam_t_m2c=[1, 2]), "image 5 instance 0 cam_t_m2c: expected 3 numbers"),
+        (lambda e: e.update(obj_id="8"), "image 5 instance 0: obj_id must be an integer"),
+    ],
+)
+def test_malformed_scene_gt(dataset_dir, mutate, pattern):
+    root, _ = dataset_dir
+    path = root / "train/000001/scene_gt.json"
+    gt = json.loads(path.read_text())
+    mutate(gt["5"][0])
+    path.write_text(json.dumps(gt))
+    with pytest.raises(bop.BopFormatError, match=f"scene 1 {pattern}"):
+        bop.BopDataset(root, split="train")
+
+
+def test_invalid_json_and_missing_info_key(dataset_dir):
+    root, _ = dataset_dir
+    (root / "train/000001/scene_gt.json").write_text("{not json")
+    with pytest.raises(bop.BopFormatError, match=r"000001.scene_gt\.json: not valid JSON"):
+        bop.BopDataset(root, split="train")
+    shutil.rmtree(root / "train/000001")
+    path = root / "train/000000/scene_gt_info.json"
+    info = json.loads(path.read_text())
+    del info["3"][0]["visib_fract"]
+    path.write_text(json.dumps(info))
+    ds = bop.BopDataset(root, split="train")
+    with pytest.raises(bop.BopFormatError, match="image 3 instance 0: missing key 'visib_fract'"):
+        ds[1]
+
+
+def test_paths_stay_inside_root(dataset_dir):
+    root, _ = dataset_dir
+    with pytest.raises(bop.BopFormatError, match="leaves the dataset root"):
+        bop.BopDataset(root, split="../train")
+    with pytest.raises(bop.BopFormatError, match="leaves the dataset root"):
+        bop.BopDataset(root, split="train", targets_file="models/../../t.json")
+    with pytest.raises(bop.BopFormatError, match="not absolute"):
+        bop.BopDataset(root, split=str(root / "train"))
+    with pytest.raises(FileNotFoundError, match="split folder"):
+        bop.BopDataset(root, split="train_pbr")
