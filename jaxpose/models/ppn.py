@@ -1,0 +1,94 @@
+"""PPN: YOLOv2 backbone + three parallel decoder blocks (A rotation, B translation, C confidence).
+
+The paper's decoder details are in a supplement we do not have; our choice, per block:
+  conv3x3 256 - BN - leaky 0.1 - conv3x3 256 - BN - leaky 0.1 - conv1x1 (linear, bias)
+on the 13 x 13 x 1024 backbone features, blocks not sharing weights (three task-specific
+decoders as in the paper's figure). Output convs per grid cell and class:
+  A: 4 C  quaternion (w, x, y, z), returned normalised (q / sqrt(|q|^2 + 1e-12), finite for
+     any q); bias (1, 0, 0, 0) and a small kernel so the first prediction is near identity.
+  B: 3 C  centre offset (2, sigmoid, in [0, 1], relative to the cell's top-left corner, in
+     cells) and depth t_z_m = depth_prior_m * exp(clip(raw, -4, 4)) (always finite, > 0;
+     the small kernel makes the initial t_z close to depth_prior_m).
+  C: C    confidence (sigmoid).
+Decoder batch norm is Flax's (eps 1e-5, momentum 0.9); the backbone's is darknet's.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from jaxpose.models.common import Dtype, batch_norm, check_images, conv, scaled
+from jaxpose.models.darknet import Darknet19Backbone
+
+DEPTH_RAW_CLIP = 4.0
+_HEAD_INIT = nn.initializers.variance_scaling(0.01, "fan_in", "normal")
+
+
+def _identity_quat_bias(key, shape, dtype=jnp.float32):
+    del key
+    return jnp.tile(jnp.asarray([1.0, 0.0, 0.0, 0.0], dtype), shape[0] // 4)
+
+
+class DecoderBlock(nn.Module):
+    """conv3x3-BN-leaky x 2 + linear 1x1 conv to `out_features` (float32 output)."""
+
+    out_features: int
+    width: float = 1.0
+    dtype: Dtype = jnp.float32
+    bias_init: nn.initializers.Initializer = nn.initializers.zeros
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        for i in range(2):
+            x = conv(scaled(256, self.width), 3, use_bias=False, dtype=self.dtype, name=f"conv{i}")(
+                x
+            )
+            x = batch_norm(train, epsilon=1e-5, momentum=0.9, dtype=self.dtype, name=f"bn{i}")(x)
+            x = nn.leaky_relu(x, negative_slope=0.1)
+        y = nn.Conv(
+            self.out_features,
+            (1, 1),
+            dtype=self.dtype,
+            param_dtype=jnp.float32,
+            kernel_init=_HEAD_INIT,
+            bias_init=self.bias_init,
+            name="out",
+        )(x)
+        return y.astype(jnp.float32)
+
+
+class PPN(nn.Module):
+    """Pose proposal network.
+
+    image_416: (B, H, W, 3) float RGB in [0, 1] (416 x 416 in the paper; any multiple of 32).
+    Returns, with S = H / 32 (13) and C = num_classes, all float32:
+      quat (B, S, S, C, 4) unit (w, x, y, z); offset (B, S, S, C, 2) in [0, 1] (x, y) cells;
+      t_z_m (B, S, S, C) metres > 0; conf (B, S, S, C) in [0, 1].
+    Params: `backbone/...` (Darknet19Backbone, darknet importer), `block_a|b|c/...`.
+    """
+
+    num_classes: int
+    width: float = 1.0
+    dtype: Dtype = jnp.float32
+    depth_prior_m: float = 1.0
+    reorg: str = "space_to_depth"
+
+    @nn.compact
+    def __call__(self, image_416: jax.Array, train: bool = False) -> dict[str, jax.Array]:
+        check_images(image_416, "PPN input image_416", min_hw=32, multiple=32)
+        if self.num_classes < 1:
+            raise ValueError(f"PPN num_classes must be >= 1, got {self.num_classes}")
+        c = self.num_classes
+        f = Darknet19Backbone(self.width, self.dtype, self.reorg, name="backbone")(image_416, train)
+        b, s_h, s_w, _ = f.shape
+        block = lambda n, name, **kw: DecoderBlock(n, self.width, self.dtype, name=name, **kw)
+        q = block(4 * c, "block_a", bias_init=_identity_quat_bias)(f, train)
+        q = q.reshape(b, s_h, s_w, c, 4)
+        q = q / jnp.sqrt(jnp.sum(jnp.square(q), axis=-1, keepdims=True) + 1e-12)
+        tr = block(3 * c, "block_b")(f, train).reshape(b, s_h, s_w, c, 3)
+        offset = jax.nn.sigmoid(tr[..., :2])
+        t_z_m = self.depth_prior_m * jnp.exp(jnp.clip(tr[..., 2], -DEPTH_RAW_CLIP, DEPTH_RAW_CLIP))
+        conf = jax.nn.sigmoid(block(c, "block_c")(f, train))
+        return {"quat": q, "offset": offset, "t_z_m": t_z_m, "conf": conf}
