@@ -147,8 +147,8 @@ def adds_distance(
     R_gt, t_gt = jnp.asarray(R_gt), jnp.asarray(t_gt)
     # Centre both sets on the GT translation: distances are unchanged and the expanded
     # |q|^2 - 2 q.r + |r|^2 in the search loses less precision in float32.
-    zero = jnp.zeros_like(t_gt)
-    x_gt = transform_points(R_gt, zero, points)
+    t_pr, t_gt = jnp.broadcast_arrays(t_pr, t_gt)
+    x_gt = transform_points(R_gt, jnp.zeros_like(t_gt), points)
     x_pr = transform_points(R_pr, t_pr - t_gt, points)
     x_pr, x_gt = jnp.broadcast_arrays(x_pr, x_gt)
     pm = _point_mask(point_mask, x_gt.shape[:-1])
@@ -281,7 +281,7 @@ def orth_loss(attn: ArrayLike, mask: ArrayLike | None = None) -> Array:
     n = a.shape[-1]
     A = a.reshape(a.shape[:-3] + (-1, n))
     gram = jnp.swapaxes(A, -1, -2) @ A
-    diff = gram - jnp.eye(n, dtype=gram.dtype)
+    diff = gram - jnp.broadcast_to(jnp.eye(n, dtype=gram.dtype), gram.shape)
     per = safe_norm(diff.reshape(diff.shape[:-2] + (n * n,)), axis=-1)
     return _masked_mean(per, mask)
 
