@@ -186,6 +186,14 @@ def _assemble(parts: list[_Part]) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     v = v - centre
     tri = v[f]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted
+    # Drop the zero-area triangles at the poles of surfaces of revolution, then the vertices
+    # no face uses any more.
+    keep = np.linalg.norm(fn, axis=1) > 1e-9
+    f, fn = f[keep], fn[keep]
+    used = np.zeros(len(v), bool)
+    used[f.ravel()] = True
+    f = (np.cumsum(used) - 1)[f].astype(np.int32)
+    v, c = v[used], c[used]
     n = np.zeros_like(v)
     for k in range(3):
         np.add.at(n, f[:, k], fn)
