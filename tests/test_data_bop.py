@@ -126,6 +126,8 @@ def test_obj_ids_preset_and_targets_select(dataset_dir):
     assert list(ds[0].instances.obj_id) == [7]
     assert list(ds[0].instances.gt_idx) == [1]  # mask file index is the scene_gt position
     assert ds.obj_index(2) == 1
+    ds = bop.BopDataset(root, split="train", min_visib_fract=0.5)
+    assert list(ds[0].instances.gt_idx) == [1]  # instance 0 of image 0 is 40 % visible
     ds = bop.BopDataset(root, split="train", preset="synthetic")
     assert [o.name for o in ds.objects][:3] == ["lblock", "mug", "drill"]
     targets = [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1},

@@ -213,3 +213,16 @@ def test_cli_and_background_folder(tmp_path):
         synthetic.main(["--out", str(tmp_path / "ds"), "--scenes", "1", "--images-per-scene",
                         "1", "--test-scenes", "0", "--max-objects", "1", "--height", "60",
                         "--width", "80", "--backgrounds", str(bg), "--seed", "1"])  # fmt: skip
+
+
+def test_synthetic_preset_and_object_set_match_the_objects():
+    objs = objects.builtin_objects()
+    preset = bop.PRESETS["synthetic"]
+    assert preset.obj_ids == tuple(o.obj_id for o in objs)
+    assert [preset.names[o.obj_id] for o in objs] == [o.name for o in objs]
+    with_sym = tuple(o.obj_id for o in objs if len(o.symmetries_discrete) or
+                     o.symmetries_continuous)  # fmt: skip
+    assert preset.symmetric_ids == with_sym
+    s = synthetic.builtin_object_set(num_points=32)
+    assert s.num_classes == len(objs)
+    np.testing.assert_array_equal(s.symmetric, [o.obj_id in with_sym for o in objs])

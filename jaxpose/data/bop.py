@@ -328,6 +328,8 @@ class BopDataset:
       targets_file: e.g. "test_targets_bop19.json" (inside root): keep only the listed images
         and, in each, the listed objects.
       load_masks: read `mask_visib` PNGs (False: Sample.mask_visib is None).
+      min_visib_fract: drop instances less visible than this (scene_gt_info `visib_fract`;
+        BOP's test targets use 0.1); images stay listed, possibly with no instance left.
       models_dir: folder of the PLY models and models_info.json, inside root.
     """
 
@@ -339,6 +341,7 @@ class BopDataset:
         preset: str | Preset | None = None,
         targets_file: str | None = None,
         load_masks: bool = True,
+        min_visib_fract: float = 0.0,
         models_dir: str = "models",
     ):
         self.root = Path(root)
@@ -351,6 +354,7 @@ class BopDataset:
         self.preset = preset
         self.split = split or (preset.train_split if preset else "train")
         self.load_masks = load_masks
+        self.min_visib_fract = float(min_visib_fract)
         self.models_dir = resolve_inside(self.root, models_dir, "models_dir")
         info = load_models_info(
             self.models_dir / "models_info.json",
@@ -533,6 +537,10 @@ class BopDataset:
                 raise BopFormatError(f"{what}: missing (scene_gt.json has more instances)")
             visib.append(_floats(_key(infos[g], "visib_fract", what), 1, f"{what} visib_fract")[0])
             bbox.append(_floats(_key(infos[g], "bbox_visib", what), 4, f"{what} bbox_visib"))
+        keep = np.asarray(visib, np.float64) >= self.min_visib_fract
+        rows, gt_idx = rows[keep], gt_idx[keep]
+        visib = np.asarray(visib, np.float32).reshape(-1)[keep]
+        bbox = np.asarray(bbox, np.float64).reshape(-1, 4)[keep]
 
         rgb_dir = scene.path / "rgb"
         rgb_path = rgb_dir / f"{im_id:06d}.png"
@@ -555,8 +563,8 @@ class BopDataset:
             R=scene.R[rows].copy(),
             t=scene.t[rows].copy(),
             mask_visib=masks,
-            visib_fract=np.asarray(visib, np.float32),
-            bbox_visib=np.asarray(bbox, np.float64).round().astype(np.int32).reshape(-1, 4),
+            visib_fract=visib,
+            bbox_visib=bbox.round().astype(np.int32),
             gt_idx=gt_idx,
         )
         return Sample(scene.scene_id, im_id, rgb, K, instances)

@@ -37,12 +37,21 @@ import numpy as np
 from jaxpose.data import bop, objects
 from jaxpose.data.augment import BackgroundSource
 
-__all__ = ["LINEMOD_K", "SyntheticConfig", "ensure_dataset", "generate", "main", "render_scene"]
+__all__ = [
+    "LINEMOD_K",
+    "SyntheticConfig",
+    "builtin_object_set",
+    "ensure_dataset",
+    "generate",
+    "main",
+    "render_scene",
+]
 
 # LINEMOD's intrinsics (BOP lm camera.json), for 480 x 640 images.
 LINEMOD_K = np.array(
     [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]], np.float64
 )
+PRESET = bop.PRESETS["synthetic"]
 MARKER = "jaxpose_synthetic.json"
 FORMAT_VERSION = 1
 _SPLITS = {"train": 0, "test": 1}
@@ -115,6 +124,28 @@ def _load_meshes(models_dir: str):
     meshes = [renderers.load_mesh(Path(models_dir) / f"obj_{o.obj_id:06d}.ply") for o in objs]
     diam = np.array([objects.models_info_entry(o)["diameter"] / 1000.0 for o in objs])
     return renderers.stack_meshes(meshes, num_points=16), diam
+
+
+def builtin_object_set(num_points: int = 10000, seed: int = 0):
+    """The built-in objects as a `jaxpose.pipeline.ObjectSet` (ids 1..8 -> index 0..7), loaded
+    exactly as from a generated dataset (PLY files written to a temporary folder)."""
+    import tempfile
+
+    from jaxpose.pipeline import ObjectSet
+
+    class _Models:  # the part of the BopDataset interface ObjectSet.from_dataset reads
+        def __init__(self, folder: Path):
+            self.folder = folder
+            self.models_info = bop.load_models_info(folder / "models_info.json", PRESET.names,
+                                                    PRESET.symmetric_ids)  # fmt: skip
+            self.obj_ids = PRESET.obj_ids
+
+        def model_path(self, obj_id: int) -> Path:
+            return self.folder / f"obj_{obj_id:06d}.ply"
+
+    with tempfile.TemporaryDirectory() as tmp:
+        models = _Models(objects.write_models(tmp))
+        return ObjectSet.from_dataset(models, num_points=num_points, seed=seed)
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
