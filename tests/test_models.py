@@ -1,0 +1,145 @@
+"""Shape, dtype, mode and range tests of the nets on tiny widths (numbers: test_convert.py)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxpose.models.darknet import Darknet19Backbone, DarknetBatchNorm
+from jaxpose.models.flownet import FlowNetS
+from jaxpose.models.ppn import PPN
+from jaxpose.models.resnet import ResNet18Embedding
+
+
+def _init(net, *args):
+    # unsafe_rbg: XLA's RngBitGenerator compiles ~6x faster on CPU than threefry.
+    return jax.jit(net.init)(jax.random.key(0, impl="unsafe_rbg"), *args)
+
+
+def _images(b, h, w, seed=0):
+    return jax.random.uniform(jax.random.key(seed), (b, h, w, 3), jnp.float32)
+
+
+def _train_apply(net, variables, *args):
+    fn = functools.partial(net.apply, train=True, mutable=["batch_stats"])
+    return jax.jit(fn)(variables, *args)
+
+
+def _check_bfloat16(make, variables, *args, apply=None):
+    """make(dtype) -> module; bfloat16 compute: float32 params and outputs, close to float32."""
+    abstract = jax.eval_shape(make(jnp.bfloat16).init, jax.random.key(0), *args)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(abstract))
+    ref = (apply or jax.jit(make(jnp.float32).apply))(variables, *args)
+    low = jax.jit(make(jnp.bfloat16).apply)(variables, *args)
+    for a, b in zip(jax.tree.leaves(low), jax.tree.leaves(ref), strict=True):
+        assert a.dtype == jnp.float32 and a.shape == b.shape
+        err = np.abs(np.asarray(a) - np.asarray(b)).max() / np.abs(np.asarray(b)).max()
+        assert 0 < err < 0.1
+    return ref
+
+
+def test_resnet_embedding_shapes_and_modes():
+    x = _images(2, 72, 88)
+    make = lambda dt: ResNet18Embedding(width=1 / 16, d_em=8, dtype=dt)
+    net = make(jnp.float32)
+    variables = _init(net, x)
+    y = _check_bfloat16(make, variables, x)
+    assert y.shape == (2, 72, 88, 8) and y.dtype == jnp.float32
+    assert np.isfinite(np.asarray(y)).all()
+    y_train, updates = _train_apply(net, variables, x)
+    assert y_train.shape == y.shape
+    assert jax.tree.structure(updates["batch_stats"]) == jax.tree.structure(
+        variables["batch_stats"]
+    )
+    old = variables["batch_stats"]["encoder"]["bn1"]["mean"]
+    assert not np.allclose(updates["batch_stats"]["encoder"]["bn1"]["mean"], old)
+    # BN in train mode uses batch statistics: the output differs from eval mode
+    assert not np.allclose(y_train, y)
+
+
+@pytest.mark.parametrize("batch_norm", [False, True])
+def test_flownet_shapes(batch_norm):
+    x_r, x_im = _images(2, 72, 88, 1), _images(2, 72, 88, 2)
+    make = lambda dt: FlowNetS(width=1 / 16, batch_norm=batch_norm, dtype=dt)
+    net = make(jnp.float32)
+    variables = _init(net, x_r, x_im)
+    if batch_norm:
+        flow = jax.jit(net.apply)(variables, x_r, x_im)
+    else:
+        flow = _check_bfloat16(make, variables, x_r, x_im)
+    assert flow.shape == (2, 72, 88, 2) and flow.dtype == jnp.float32
+    assert np.isfinite(np.asarray(flow)).all() and np.abs(np.asarray(flow)).max() > 0
+    assert ("batch_stats" in variables) == batch_norm
+    if batch_norm:
+        flow_train, _ = _train_apply(net, variables, x_r, x_im)
+        assert flow_train.shape == flow.shape
+
+
+def test_darknet_backbone_and_ppn_shapes():
+    x = _images(2, 96, 64)
+    make = lambda dt: PPN(num_classes=3, width=1 / 32, dtype=dt, depth_prior_m=0.8)
+    net = make(jnp.float32)
+    variables = _init(net, x)
+    apply = jax.jit(net.apply)
+    out = _check_bfloat16(make, variables, x, apply=apply)
+    assert {k: v.shape for k, v in out.items()} == {
+        "quat": (2, 3, 2, 3, 4),
+        "offset": (2, 3, 2, 3, 2),
+        "t_z_m": (2, 3, 2, 3),
+        "conf": (2, 3, 2, 3),
+    }
+    assert all(v.dtype == jnp.float32 for v in out.values())
+    np.testing.assert_allclose(np.linalg.norm(out["quat"], axis=-1), 1.0, rtol=1e-5)
+    # initialisation: near-identity rotation, depth near the prior
+    assert np.all(np.asarray(out["quat"])[..., 0] > 0.9)
+    np.testing.assert_allclose(out["t_z_m"], 0.8, rtol=0.1)
+    for k in ("offset", "conf"):
+        assert np.all((np.asarray(out[k]) >= 0) & (np.asarray(out[k]) <= 1))
+    out_train, updates = _train_apply(net, variables, x)
+    assert set(updates["batch_stats"]) == {"backbone", "block_a", "block_b", "block_c"}
+
+    # the backbone alone, both reorg permutations, share the parameter tree
+    bb_vars = {k: v["backbone"] for k, v in variables.items()}
+    feats = {
+        r: jax.jit(Darknet19Backbone(1 / 32, reorg=r).apply)(bb_vars, x)
+        for r in ("space_to_depth", "darknet")
+    }
+    assert feats["darknet"].shape == (2, 3, 2, 32)
+    assert not np.allclose(feats["darknet"], feats["space_to_depth"])
+
+    # finite and positive for extreme raw head outputs (zero quaternion, huge depth logit)
+    params = jax.tree.map(lambda a: a, variables["params"])
+    params["block_a"]["out"] = jax.tree.map(jnp.zeros_like, params["block_a"]["out"])
+    params["block_b"]["out"]["bias"] = jnp.full_like(params["block_b"]["out"]["bias"], 1e30)
+    out = apply({**variables, "params": params}, x)
+    for k, v in out.items():
+        assert np.isfinite(np.asarray(v)).all(), k
+    assert np.all(np.asarray(out["t_z_m"]) > 0)
+
+
+def test_darknet_batch_norm_train_matches_darknet():
+    x = np.random.default_rng(0).normal(1.0, 2.0, (2, 3, 5, 4)).astype(np.float32)
+    bn = DarknetBatchNorm()
+    variables = bn.init(jax.random.key(0), x, train=False)
+    y, upd = bn.apply(variables, x, train=True, mutable=["batch_stats"])
+    flat = x.reshape(-1, 4).astype(np.float64)
+    mean, var = flat.mean(0), flat.var(0, ddof=1)  # darknet's variance_cpu divides by n - 1
+    np.testing.assert_allclose(y, (x - mean) / (np.sqrt(var) + 1e-6), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(upd["batch_stats"]["mean"], 0.01 * mean, rtol=1e-5)
+    np.testing.assert_allclose(upd["batch_stats"]["var"], 0.99 + 0.01 * var, rtol=1e-5)
+
+
+def test_bad_inputs_raise():
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match="x_image"):
+        FlowNetS(width=1 / 16).init(key, _images(1, 64, 64), _images(1, 64, 32))
+    with pytest.raises(ValueError, match="ResNet18Embedding input"):
+        ResNet18Embedding(width=1 / 16).init(key, jnp.zeros((1, 64, 64)))
+    with pytest.raises(ValueError, match="image_416.*multiples of 32"):
+        PPN(2, width=1 / 32).init(key, jnp.zeros((1, 100, 100, 3)))
+    with pytest.raises(ValueError, match="dtype"):
+        PPN(2, width=1 / 32).init(key, jnp.zeros((1, 64, 64, 3), jnp.uint8))
+    with pytest.raises(ValueError, match="reorg"):
+        Darknet19Backbone(1 / 32, reorg="yolo").init(key, jnp.zeros((1, 64, 64, 3)))
