@@ -1,0 +1,211 @@
+"""Silhouette antialiasing: soft edges whose gradients move the outline (nvdiffrast's idea).
+
+Method. A hard raster is piecewise constant in the pose, so an image loss gets no gradient from
+pixels that an object edge crosses. We blend colours across silhouette edges by how far the edge
+lies from the pixel centres, which makes the image a continuous function of the vertex positions:
+
+1. For every pair of 4-neighbour pixels P, Q (Q right of or below P) whose triangles differ and
+   are not edge-adjacent in the mesh, the *front* pixel F is the covered one, or the nearer one
+   (z-buffer) if both are covered; O is the other. Starting at F's triangle we walk along the
+   segment F -> O (at most ``MAX_WALK`` triangles, through the mesh's edge adjacency) to the
+   edge where it leaves the triangle; a boundary edge, or an edge whose neighbouring triangle
+   folds back in screen space (its third vertex lies on the same side of the edge as ours), is
+   a *silhouette* edge. Reaching O's own triangle means there is no silhouette between F and O.
+2. The silhouette edge (a, b) crosses the segment at t = s(F) / (s(F) - s(O)),
+   s(X) = cross(b - a, X - a), t in [0, 1] from F's centre. Along the pair's axis F's pixel is
+   covered by the front surface over a length 1/2 + t and O's over t - 1/2, so
+     t < 1/2:  C_F += (1/2 - t) (C_O - C_F)       else:  C_O += (t - 1/2) (C_F - C_O)
+   with C the colours before blending. Contributions of the (up to 4) pairs of a pixel add up.
+   The result is continuous when the edge crosses a pixel centre (the raster flips exactly when a
+   blend weight reaches 1/2), and d out / d t = C_F - C_O at the receiving pixel, so moving the
+   edge towards O increases the front colour there: correct-sign silhouette gradients w.r.t.
+   the edge's screen vertices (a, b), hence the pose. The colours get their gradients too.
+3. A coverage channel (1 where a triangle is visible, 0 elsewhere) blended the same way is the
+   soft mask.
+
+Interior edges between triangles of the same smooth surface are not silhouettes and get no
+blending; creases with a colour jump (e.g. box faces) are not antialiased either. The pair test
+only sees silhouettes that pass between two pixel centres of different triangle ids, so details
+thinner than a pixel are approximate (as in nvdiffrast).
+
+Two implementations with identical outputs: ``antialias`` (Warp: one kernel finds each pair's
+silhouette crossing once, one blends, and a hand-written adjoint kernel is attached with
+``jax.custom_vjp``) and ``antialias_reference`` (jax.numpy + autodiff, for the tests).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from renderers import interop
+from renderers.kernels import MAX_WALK
+
+
+def _edge_fn(a, b, p):
+    """cross(b - a, p - a) with the canonical endpoint order of ``kernels.edge_fn``."""
+    first = (a[..., 0] < b[..., 0]) | ((a[..., 0] == b[..., 0]) & (a[..., 1] <= b[..., 1]))
+    fwd = (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (
+        p[..., 0] - a[..., 0]
+    )
+    bwd = (a[..., 0] - b[..., 0]) * (p[..., 1] - b[..., 1]) - (a[..., 1] - b[..., 1]) * (
+        p[..., 0] - b[..., 0]
+    )
+    return jnp.where(first, fwd, -bwd)
+
+
+def _gather_rows(table, idx):
+    """table (B, N, ...) gathered at idx (B, P) -> (B, P, ...)."""
+    return jax.vmap(lambda tb, ib: tb[ib])(table, idx)
+
+
+def _pair_blend(image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
+    """Blend terms for pairs P -> Q: returns (delta_P, delta_Q), each (B, Np, C).
+
+    p_yx, q_yx: (Np, 2) int pixel coordinates. faces_b, nbr_b, opp_b: (B, F, 3) per crop.
+    """
+    num_b = tri_id.shape[0]
+    tp = tri_id[:, p_yx[:, 0], p_yx[:, 1]]
+    tq = tri_id[:, q_yx[:, 0], q_yx[:, 1]]
+    zp = zbuf[:, p_yx[:, 0], p_yx[:, 1]]
+    zq = zbuf[:, q_yx[:, 0], q_yx[:, 1]]
+    cp = image[:, p_yx[:, 0], p_yx[:, 1]]
+    cq = image[:, q_yx[:, 0], q_yx[:, 1]]
+    front_p = (tp >= 0) & ~((tq >= 0) & (zq < zp))
+    tf = jnp.where(front_p, tp, tq)
+    to = jnp.where(front_p, tq, tp)
+    pxy = jnp.stack([p_yx[:, 1], p_yx[:, 0]], -1).astype(jnp.float32)
+    qxy = jnp.stack([q_yx[:, 1], q_yx[:, 0]], -1).astype(jnp.float32)
+    pf = jnp.where(front_p[..., None], pxy[None], qxy[None])
+    po = jnp.where(front_p[..., None], qxy[None], pxy[None])
+
+    both = (tp >= 0) & (tq >= 0)
+    adjacent = both & jnp.any(_gather_rows(nbr_b, jnp.maximum(tp, 0)) == tq[..., None], axis=-1)
+    active = (tp != tq) & ~adjacent
+    cur = jnp.maximum(tf, 0)
+    hit = jnp.zeros_like(active)
+    t_hit = jnp.zeros(tp.shape, jnp.float32)
+    xy = verts_scr[..., :2]
+    for _ in range(MAX_WALK):
+        fi = _gather_rows(faces_b, cur)  # (B, Np, 3)
+        v = _gather_rows(xy, fi.reshape(num_b, -1)).reshape(*fi.shape, 2)
+        ks = jnp.arange(3)
+        a, b, c = v[..., (ks + 1) % 3, :], v[..., (ks + 2) % 3, :], v
+        sc = _edge_fn(a, b, c)
+        so = _edge_fn(a, b, po[..., None, :])
+        sf = _edge_fn(a, b, pf[..., None, :])
+        cand = (so * sc < 0.0) & (sf * sc >= 0.0)
+        den = jnp.where(cand, sf - so, 1.0)
+        tk = jnp.where(cand, sf / den, 2.0)
+        k = jnp.argmin(tk, axis=-1)
+        t_best = jnp.take_along_axis(tk, k[..., None], -1)[..., 0]
+        found = jnp.any(cand, axis=-1) & (t_best <= 1.0)
+        n = jnp.take_along_axis(_gather_rows(nbr_b, cur), k[..., None], -1)[..., 0]
+        d = jnp.take_along_axis(_gather_rows(opp_b, cur), k[..., None], -1)[..., 0]
+        vd = _gather_rows(verts_scr, jnp.maximum(d, 0))
+        ak = jnp.take_along_axis(a, k[..., None, None], -2)[..., 0, :]
+        bk = jnp.take_along_axis(b, k[..., None, None], -2)[..., 0, :]
+        sck = jnp.take_along_axis(sc, k[..., None], -1)[..., 0]
+        fold = _edge_fn(ak, bk, vd[..., :2]) * sck > 0.0
+        silhouette = (n < 0) | (vd[..., 2] <= 0.0) | fold
+        go_on = active & found & (n != to)
+        new_hit = go_on & silhouette
+        hit = hit | new_hit
+        t_hit = jnp.where(new_hit, t_best, t_hit)
+        active = go_on & ~silhouette
+        cur = jnp.where(active, n, cur)
+
+    alpha = jnp.abs(t_hit - 0.5)
+    recv_p = front_p == (t_hit < 0.5)
+    delta_p = jnp.where((hit & recv_p)[..., None], alpha[..., None] * (cq - cp), 0.0)
+    delta_q = jnp.where((hit & ~recv_p)[..., None], alpha[..., None] * (cp - cq), 0.0)
+    return delta_p, delta_q
+
+
+def antialias_reference(
+    image: jax.Array,
+    tri_id: jax.Array,
+    zbuf: jax.Array,
+    verts_scr: jax.Array,
+    faces: jax.Array,
+    neighbors: jax.Array,
+    opposite: jax.Array,
+    obj_idx: jax.Array,
+) -> jax.Array:
+    """Pure-JAX ``antialias``; same arguments and result."""
+    num_b, height, width, num_c = image.shape
+    faces_b, nbr_b, opp_b = faces[obj_idx], neighbors[obj_idx], opposite[obj_idx]
+    out = image
+    ys, xs = jnp.meshgrid(jnp.arange(height), jnp.arange(width - 1), indexing="ij")
+    p = jnp.stack([ys.reshape(-1), xs.reshape(-1)], -1)
+    dp, dq = _pair_blend(
+        image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p, p + jnp.array([[0, 1]])
+    )
+    dp = dp.reshape(num_b, height, width - 1, num_c)
+    dq = dq.reshape(num_b, height, width - 1, num_c)
+    out = out + jnp.pad(dp, ((0, 0), (0, 0), (0, 1), (0, 0)))
+    out = out + jnp.pad(dq, ((0, 0), (0, 0), (1, 0), (0, 0)))
+    ys, xs = jnp.meshgrid(jnp.arange(height - 1), jnp.arange(width), indexing="ij")
+    p = jnp.stack([ys.reshape(-1), xs.reshape(-1)], -1)
+    dp, dq = _pair_blend(
+        image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p, p + jnp.array([[1, 0]])
+    )
+    dp = dp.reshape(num_b, height - 1, width, num_c)
+    dq = dq.reshape(num_b, height - 1, width, num_c)
+    out = out + jnp.pad(dp, ((0, 0), (0, 1), (0, 0), (0, 0)))
+    out = out + jnp.pad(dq, ((0, 0), (1, 0), (0, 0), (0, 0)))
+    return out
+
+
+@jax.custom_vjp
+def _blend_warp(image, verts_scr, pair_t, pair_edge):
+    return interop.antialias_fwd_ffi(image, pair_t, pair_edge)
+
+
+def _blend_fwd(image, verts_scr, pair_t, pair_edge):
+    out = interop.antialias_fwd_ffi(image, pair_t, pair_edge)
+    return out, (image, verts_scr, pair_t, pair_edge)
+
+
+def _blend_bwd(res, g_out):
+    image, verts_scr, pair_t, pair_edge = res
+    g_verts, g_image = interop.antialias_bwd_ffi(
+        image, pair_t, pair_edge, verts_scr, g_out.astype(jnp.float32)
+    )
+    return g_image, g_verts, None, None
+
+
+_blend_warp.defvjp(_blend_fwd, _blend_bwd)
+
+
+def antialias(
+    image: jax.Array,
+    tri_id: jax.Array,
+    zbuf: jax.Array,
+    verts_scr: jax.Array,
+    faces: jax.Array,
+    neighbors: jax.Array,
+    opposite: jax.Array,
+    obj_idx: jax.Array,
+) -> jax.Array:
+    """Blend colours across silhouette edges (see module docstring).
+
+    Args:
+      image: (B, H, W, C) float32 colours before blending (background filled in), differentiable.
+      tri_id, zbuf: (B, H, W) from ``raster.rasterize`` (no gradient).
+      verts_scr: (B, V, 3) float32 screen vertices, differentiable in (x, y).
+      faces, neighbors, opposite: (O, F, 3) int32 (``MeshBatch.faces`` / ``face_neighbors`` /
+        ``face_opposite``); obj_idx (B,) int32.
+    Returns:
+      (B, H, W, C) float32 antialiased image.
+    """
+    pair_t, pair_edge = interop.silhouette_pairs_ffi(
+        tri_id,
+        jax.lax.stop_gradient(zbuf),
+        jax.lax.stop_gradient(verts_scr),
+        faces,
+        neighbors,
+        opposite,
+        obj_idx,
+    )
+    return _blend_warp(image.astype(jnp.float32), verts_scr, pair_t, pair_edge)

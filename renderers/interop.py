@@ -1,0 +1,294 @@
+"""The one place where Warp kernels become JAX operations (``warp.jax_kernel``, XLA FFI).
+
+Each function here takes and returns jax arrays, runs inside ``jax.jit`` / ``jax.vmap`` on CPU
+and CUDA without a host round trip, and is not differentiable by itself (``interpolate.py`` and
+``antialias.py`` attach hand-written adjoints with ``jax.custom_vjp``). Notes on the FFI layer:
+  * outputs of a call are uninitialised memory, so buffers that kernels accumulate into
+    (z-buffer, triangle ids, gradients) are passed in through ``in_out_argnames``;
+  * under ``vmap`` every input is broadcast along the vmapped axes, which are folded into the
+    leading axis (see ``kernels.py`` for how the kernels index meshes then);
+  * scalars must be static Python values: the unbatched crop and object counts.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import warp as wp
+
+from renderers import kernels
+
+_FAR = 3.0e38  # initial z-buffer value
+
+
+@functools.cache
+def _ffi(name: str, num_outputs: int, in_out: tuple[str, ...] = ()):
+    return wp.jax_kernel(
+        getattr(kernels, name), num_outputs=num_outputs, in_out_argnames=list(in_out) or None
+    )
+
+
+def _by_platform(fn, *args):
+    """fn(*args, cpu=bool): Warp runs CPU kernels on one thread, so there each thread loops over
+    a whole row / mesh (no index unravelling per pixel, no atomics needed); on CUDA one thread
+    per pixel / triangle."""
+    return jax.lax.platform_dependent(
+        *args,
+        cpu=lambda *a: _as_tuple(fn(*a, cpu=True)),
+        default=lambda *a: _as_tuple(fn(*a, cpu=False)),
+    )
+
+
+def _as_tuple(x):
+    return tuple(x) if isinstance(x, (list, tuple)) else (x,)
+
+
+def _pixel_launch(shape_bhw, cpu: bool):
+    num_b, height, width = shape_bhw
+    chunk = width if cpu else 1
+    return chunk, (num_b, height, -(-width // chunk))
+
+
+def rasterize_ffi(
+    verts: jax.Array,
+    faces: jax.Array,
+    obj_idx: jax.Array,
+    num_objects: int,
+    height: int,
+    width: int,
+) -> tuple[jax.Array, jax.Array]:
+    """verts (B, V, 3) float32, faces (O, F, 3) int32, obj_idx (B,) int32 ->
+    (tri_id (B, H, W) int32 with -1 empty, zbuf (B, H, W) float32 with 3e38 empty)."""
+
+    def run(verts, faces, obj_idx, cpu):
+        num_b, num_f = verts.shape[0], faces.shape[1]
+        zbuf = jnp.full((num_b, height, width), _FAR, jnp.float32)
+        tri = jnp.full((num_b, height, width), -1, jnp.int32)
+        call = _ffi("rasterize", 2, ("zbuf", "tri_id"))
+        if cpu:
+            return call(
+                verts,
+                faces,
+                obj_idx,
+                num_b,
+                num_objects,
+                num_f,
+                kernels.MODE_SERIAL,
+                zbuf,
+                tri,
+                launch_dims=(num_b, 1),
+            )
+        for mode in (kernels.MODE_DEPTH, kernels.MODE_ID):
+            zbuf, tri = call(
+                verts,
+                faces,
+                obj_idx,
+                num_b,
+                num_objects,
+                1,
+                mode,
+                zbuf,
+                tri,
+                launch_dims=(num_b, num_f),
+            )
+        return zbuf, tri
+
+    zbuf, tri = _by_platform(run, verts, faces, obj_idx)
+    return tri, zbuf
+
+
+def interpolate_fwd_ffi(tri_id, verts, faces, obj_idx, attrs):
+    """-> (out (B, H, W, C), depth (B, H, W)); attrs (O, V, C) float32."""
+
+    def run(tri_id, verts, faces, obj_idx, attrs, cpu):
+        chunk, launch = _pixel_launch(tri_id.shape, cpu)
+        return _ffi("interpolate_fwd", 2)(
+            tri_id,
+            verts,
+            faces,
+            obj_idx,
+            attrs,
+            tri_id.shape[0],
+            attrs.shape[0],
+            chunk,
+            launch_dims=launch,
+            output_dims={"out": (*tri_id.shape, attrs.shape[2]), "depth": tri_id.shape},
+        )
+
+    out, depth = _by_platform(run, tri_id, verts, faces, obj_idx, attrs)
+    return out, depth
+
+
+def interpolate_bwd_ffi(tri_id, verts, faces, obj_idx, attrs, g_out, g_depth):
+    """-> g_verts (B, V, 3)."""
+
+    def run(tri_id, verts, faces, obj_idx, attrs, g_out, g_depth, cpu):
+        chunk, launch = _pixel_launch(tri_id.shape, cpu)
+        g_verts = jnp.zeros(verts.shape, jnp.float32)
+        (g_verts,) = _ffi("interpolate_bwd", 1, ("g_verts",))(
+            tri_id,
+            verts,
+            faces,
+            obj_idx,
+            attrs,
+            g_out,
+            g_depth,
+            tri_id.shape[0],
+            attrs.shape[0],
+            chunk,
+            g_verts,
+            launch_dims=launch,
+        )
+        return g_verts
+
+    (g_verts,) = _by_platform(run, tri_id, verts, faces, obj_idx, attrs, g_out, g_depth)
+    return g_verts
+
+
+def silhouette_pairs_ffi(tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx):
+    """-> (pair_t (B, H, W, 2) float32, pair_edge (B, H, W, 2, 3) int32); see kernels.py."""
+
+    def run(tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx, cpu):
+        chunk, launch = _pixel_launch(tri_id.shape, cpu)
+        return _ffi("silhouette_pairs", 2)(
+            tri_id,
+            zbuf,
+            verts,
+            faces,
+            neighbors,
+            opposite,
+            obj_idx,
+            tri_id.shape[0],
+            faces.shape[0],
+            chunk,
+            launch_dims=launch,
+            output_dims={"pair_t": (*tri_id.shape, 2), "pair_edge": (*tri_id.shape, 2)},
+        )
+
+    pair_t, pair_edge = _by_platform(run, tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx)
+    return pair_t, pair_edge
+
+
+def antialias_fwd_ffi(image, pair_t, pair_edge):
+    """-> out (B, H, W, C)."""
+
+    def run(image, pair_t, pair_edge, cpu):
+        chunk, launch = _pixel_launch(image.shape[:3], cpu)
+        return _ffi("antialias_fwd", 1)(
+            image, pair_t, pair_edge, chunk, launch_dims=launch, output_dims={"out": image.shape}
+        )
+
+    (out,) = _by_platform(run, image, pair_t, pair_edge)
+    return out
+
+
+def antialias_bwd_ffi(image, pair_t, pair_edge, verts, g_out):
+    """-> (g_verts (B, V, 3), g_image (B, H, W, C))."""
+
+    def run(image, pair_t, pair_edge, verts, g_out, cpu):
+        chunk, launch = _pixel_launch(image.shape[:3], cpu)
+        g_verts = jnp.zeros(verts.shape, jnp.float32)
+        return _ffi("antialias_bwd", 2, ("g_verts",))(
+            image,
+            pair_t,
+            pair_edge,
+            verts,
+            g_out,
+            chunk,
+            g_verts,
+            launch_dims=launch,
+            output_dims={"g_image": image.shape},
+        )
+
+    g_verts, g_image = _by_platform(run, image, pair_t, pair_edge, verts, g_out)
+    return g_verts, g_image
+
+
+def shade_fwd_ffi(
+    tri_id, verts, faces, obj_idx, colors, normals, uvs, textures, tex_hw, has_tex, light, shading
+):
+    """-> (out (B, H, W, 4), depth (B, H, W)); see kernels.shade_fwd for the layouts."""
+
+    def run(*args, cpu):
+        tri_id = args[0]
+        chunk, launch = _pixel_launch(tri_id.shape, cpu)
+        return _ffi("shade_fwd", 2)(
+            *args,
+            tri_id.shape[0],
+            colors.shape[0],
+            chunk,
+            launch_dims=launch,
+            output_dims={"out": (*tri_id.shape, 4), "depth": tri_id.shape},
+        )
+
+    args = (
+        tri_id,
+        verts,
+        faces,
+        obj_idx,
+        colors,
+        normals,
+        uvs,
+        textures,
+        tex_hw,
+        has_tex,
+        light,
+        shading,
+    )
+    out, depth = _by_platform(run, *args)
+    return out, depth
+
+
+def shade_bwd_ffi(
+    tri_id,
+    verts,
+    faces,
+    obj_idx,
+    colors,
+    normals,
+    uvs,
+    textures,
+    tex_hw,
+    has_tex,
+    light,
+    shading,
+    g_out,
+    g_depth,
+):
+    """-> (g_verts (B, V, 3), g_light (B, 3))."""
+
+    def run(*args, cpu):
+        tri_id = args[0]
+        chunk, launch = _pixel_launch(tri_id.shape, cpu)
+        g_verts = jnp.zeros(verts.shape, jnp.float32)
+        g_verts, g_light = _ffi("shade_bwd", 2, ("g_verts",))(
+            *args,
+            tri_id.shape[0],
+            colors.shape[0],
+            chunk,
+            g_verts,
+            launch_dims=launch,
+            output_dims={"g_light": launch},
+        )
+        return g_verts, jnp.sum(g_light, axis=(1, 2))
+
+    args = (
+        tri_id,
+        verts,
+        faces,
+        obj_idx,
+        colors,
+        normals,
+        uvs,
+        textures,
+        tex_hw,
+        has_tex,
+        light,
+        shading,
+        g_out,
+        g_depth,
+    )
+    g_verts, g_light = _by_platform(run, *args)
+    return g_verts, g_light

@@ -1,0 +1,150 @@
+"""``render``: a batch of crops of posed meshes -> RGB, depth, soft mask, triangle ids.
+
+Pipeline (nvdiffrast style, each step its own module):
+  raster.project_vertices (JAX) -> raster.rasterize (Warp, no gradient) -> shade.shade
+  (interpolation, texture, Lambertian light; Warp + hand-written adjoint) -> background (JAX)
+  -> antialias.antialias (Warp + hand-written adjoint) for silhouette gradients.
+
+Shading: rgb = albedo * (ambient + diffuse * max(0, <n, l>)), with n the interpolated vertex
+normal and l = ``light_dir_cam`` the unit direction from the surface towards the light, camera
+frame (the default (0, 0, -1) is a headlight). It is evaluated in the object frame
+(<R n_obj, l> = <n_obj, R^T l>), so the pose gradient through the normals is a 3-vector per crop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from renderers import antialias as aa_mod
+from renderers import shade as shade_mod
+from renderers.mesh import MeshBatch
+from renderers.raster import project_vertices, rasterize
+
+
+@flax.struct.dataclass
+class RenderOutput:
+    """rgb (B, H, W, 3) float32 [0, 1]; depth (B, H, W) float32 metres, exact (perspective-correct
+    z of the visible surface) wherever ``tri_id >= 0`` and 0 elsewhere; mask (B, H, W) float32 in
+    [0, 1], 1 inside, soft across the silhouette (it can be > 0 on a pixel just outside, where
+    depth is 0: use ``tri_id >= 0`` as the hard mask); tri_id (B, H, W) int32 visible face of
+    ``meshes.faces[obj_idx]``, -1 where empty."""
+
+    rgb: jax.Array
+    depth: jax.Array
+    mask: jax.Array
+    tri_id: jax.Array
+
+
+def _check(name: str, x, shape: Sequence[int | None]) -> None:
+    s = tuple(jnp.shape(x))
+    if len(s) != len(shape) or any(e is not None and e != d for e, d in zip(shape, s, strict=True)):
+        want = tuple("B" if e is None else e for e in shape)
+        raise ValueError(f"render: {name} must have shape {want}, got {s}")
+
+
+def render(
+    meshes: MeshBatch,
+    obj_idx: jax.Array,
+    R: jax.Array,
+    t: jax.Array,
+    K: jax.Array,
+    height: int = 256,
+    width: int = 256,
+    light_dir_cam: Sequence[float] | jax.Array = (0.0, 0.0, -1.0),
+    ambient: float = 0.4,
+    diffuse: float = 0.6,
+    background: float | jax.Array = 0.0,
+    antialias: bool = True,
+    stop_gradient: bool = False,
+    near_m: float = 0.01,
+    backend: str = "warp",
+) -> RenderOutput:
+    """Render B crops, crop b showing object ``obj_idx[b]`` at pose (R[b], t[b]) seen through K[b].
+
+    Args:
+      meshes: MeshBatch from ``stack_meshes``.
+      obj_idx: (B,) int32 object index per crop.
+      R: (B, 3, 3), t: (B, 3) metres, T_cam_obj (x_cam = R x_obj + t).
+      K: (B, 3, 3) intrinsics of the crop, pixels (pixel (i, j) centre at x=j, y=i).
+      height, width: static crop size (any, e.g. 480 x 640 for whole scene images).
+      light_dir_cam: (3,) or (B, 3) direction towards the light, camera frame (normalised here).
+      ambient, diffuse: shading weights (see module docstring).
+      background: scalar, (3,) or (B, H, W, 3) colour of empty pixels.
+      antialias: blend across silhouettes (soft mask and silhouette gradients); False gives
+        the hard raster (mask = tri_id >= 0 as float).
+      stop_gradient: no gradient through the render (as in DeepIM).
+      near_m: near plane in metres; triangles with a vertex nearer than this are skipped.
+      backend: "warp" (fast kernels with hand-written adjoints) or "jax" (reference
+        interpolation / antialiasing in jax.numpy; same results, much slower on CPU).
+    Returns:
+      RenderOutput (see its docstring). Works under jit (height/width/flags static), vmap, grad.
+      Vertex colours and textures get no gradient.
+    """
+    num_b = jnp.shape(obj_idx)[0] if jnp.ndim(obj_idx) == 1 else None
+    _check("obj_idx", obj_idx, (None,))
+    _check("R", R, (num_b, 3, 3))
+    _check("t", t, (num_b, 3))
+    _check("K", K, (num_b, 3, 3))
+    if not jnp.issubdtype(jnp.result_type(obj_idx), jnp.integer):
+        raise ValueError(
+            f"render: obj_idx must be an integer array, got {jnp.result_type(obj_idx)}"
+        )
+    if not isinstance(meshes, MeshBatch):
+        raise TypeError(f"render: meshes must be a MeshBatch, got {type(meshes).__name__}")
+    if int(height) <= 1 or int(width) <= 1:
+        raise ValueError(f"render: height and width must be > 1, got {height} x {width}")
+    if backend not in ("warp", "jax"):
+        raise ValueError(f"render: backend must be 'warp' or 'jax', got {backend!r}")
+    height, width = int(height), int(width)
+    light = jnp.asarray(light_dir_cam, jnp.float32)
+    if light.shape not in ((3,), (num_b, 3)):
+        raise ValueError(f"render: light_dir_cam must be (3,) or (B, 3), got {light.shape}")
+    bg = jnp.asarray(background, jnp.float32)
+    if bg.shape not in ((), (3,), (num_b, height, width, 3)):
+        raise ValueError(f"render: background must be scalar, (3,) or (B, H, W, 3), got {bg.shape}")
+
+    R = jnp.asarray(R, jnp.float32)
+    t = jnp.asarray(t, jnp.float32)
+    K = jnp.asarray(K, jnp.float32)
+    obj_idx = jnp.asarray(obj_idx, jnp.int32)
+    if stop_gradient:
+        R, t, K = jax.lax.stop_gradient((R, t, K))
+    shade = shade_mod.shade if backend == "warp" else shade_mod.shade_reference
+    antialias_fn = aa_mod.antialias if backend == "warp" else aa_mod.antialias_reference
+
+    faces = jnp.where(meshes.face_mask[..., None], meshes.faces, 0)
+    verts_scr = project_vertices(meshes.vertices[obj_idx], R, t, K, near_m)
+    tri_id, zbuf = rasterize(verts_scr, faces, obj_idx, meshes.num_objects, height, width)
+
+    light = jnp.broadcast_to(light, (num_b, 3))
+    light = light * jax.lax.rsqrt(jnp.maximum(jnp.sum(light * light, -1, keepdims=True), 1e-24))
+    light_obj = jnp.sum(R * light[:, :, None], axis=1)  # R^T l
+    ambient = jnp.broadcast_to(jnp.asarray(ambient, jnp.float32), (num_b,))
+    diffuse = jnp.broadcast_to(jnp.asarray(diffuse, jnp.float32), (num_b,))
+    img, depth = shade(tri_id, verts_scr, faces, obj_idx, meshes, light_obj, ambient, diffuse)
+
+    covered = tri_id >= 0
+    bg = jnp.broadcast_to(bg if bg.ndim else bg[None], (num_b, height, width, 3))
+    bg = jnp.concatenate([bg, jnp.zeros((num_b, height, width, 1), jnp.float32)], -1)
+    img = jnp.where(covered[..., None], img, bg)
+    if antialias:
+        img = antialias_fn(
+            img,
+            tri_id,
+            zbuf,
+            verts_scr,
+            faces,
+            meshes.face_neighbors,
+            meshes.face_opposite,
+            obj_idx,
+        )
+    return RenderOutput(
+        rgb=jnp.clip(img[..., :3], 0.0, 1.0),
+        depth=depth,
+        mask=jnp.clip(img[..., 3], 0.0, 1.0),
+        tri_id=tri_id,
+    )
