@@ -41,15 +41,18 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
 
 
 def _noise(rng: np.random.Generator, h: int, w: int, octaves: int = 4) -> np.ndarray:
-    """Fractal value noise (h, w) float32 in [0, 1]: random grids upsampled and summed."""
-    acc = np.zeros((h, w), np.float32)
+    """Fractal value noise (h, w) float32 in [0, 1]: random grids summed at a quarter of the
+    resolution, then upsampled once (the noise is smooth, so nothing is lost)."""
+    sh, sw = max(2, h // 4), max(2, w // 4)
+    acc = np.zeros((sh, sw), np.float32)
     base = int(rng.integers(2, 6))
     weight = 1.0
     for o in range(octaves):
         n = base * 2**o
         small = rng.random((n, max(2, n * w // max(h, 1))), dtype=np.float32)
-        acc += weight * cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+        acc += weight * cv2.resize(small, (sw, sh), interpolation=cv2.INTER_CUBIC)
         weight *= 0.5
+    acc = cv2.resize(acc, (w, h), interpolation=cv2.INTER_LINEAR)
     acc -= acc.min()
     return acc / max(float(acc.max()), 1e-6)
 
@@ -58,22 +61,28 @@ def procedural_background(rng: np.random.Generator, h: int, w: int) -> np.ndarra
     """A random textured background uint8 (h, w, 3): coloured noise, stripes or checks, plus
     random shapes (rectangles, ellipses, lines) so edges and clutter appear as in real scenes."""
     kind = int(rng.integers(3))
-    c0, c1 = rng.random(3), rng.random(3)
+    c0, c1 = rng.random(3, dtype=np.float32), rng.random(3, dtype=np.float32)
     if kind == 0:
         s = _noise(rng, h, w)
     else:
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        y = np.arange(h, dtype=np.float32)[:, None]
+        x = np.arange(w, dtype=np.float32)[None, :]
         a = rng.uniform(0, np.pi)
-        period = rng.uniform(8, 80)
-        u = (np.cos(a) * xx + np.sin(a) * yy) / period
+        period = np.float32(rng.uniform(8, 80))
+        ca, sa = np.float32(np.cos(a)), np.float32(np.sin(a))
+        u = (ca * x + sa * y) / period
         if kind == 1:
-            s = 0.5 + 0.5 * np.sin(2 * np.pi * u)
+            s = 0.5 + 0.5 * np.sin(np.float32(2 * np.pi) * u)
         else:
-            v = (-np.sin(a) * xx + np.cos(a) * yy) / period
+            v = (ca * y - sa * x) / period
             s = ((np.floor(u) + np.floor(v)) % 2).astype(np.float32)
         s = 0.7 * s + 0.3 * _noise(rng, h, w, 3)
-    img = (1 - s[..., None]) * c0 + s[..., None] * c1
-    img = np.ascontiguousarray(img * 255, np.float32).astype(np.uint8)
+    # Colour ramp c0 -> c1 as a lookup table on the 8-bit pattern (numpy broadcasting over
+    # (H, W, 3) float arrays costs ten times more).
+    ramp = c0[None] + np.linspace(0, 1, 256, dtype=np.float32)[:, None] * (c1 - c0)[None]
+    lut = np.round(ramp * 255).astype(np.uint8)[None]  # (1, 256, 3)
+    s8 = np.round(s * 255).astype(np.uint8)
+    img = cv2.LUT(cv2.merge([s8, s8, s8]), lut)
     for _ in range(int(rng.integers(3, 15))):
         color = tuple(int(v) for v in rng.integers(0, 256, 3))
         x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
@@ -133,13 +142,20 @@ def jitter_hsv(
     rgb: np.ndarray, hue_shift: float, saturation_scale: float, exposure_scale: float
 ) -> np.ndarray:
     """uint8 (H, W, 3) RGB with hue shifted by hue_shift (fraction of the colour circle) and
-    saturation / value multiplied by the scales (clipped to [0, 1])."""
-    hsv = cv2.cvtColor(rgb.astype(np.float32) / 255.0, cv2.COLOR_RGB2HSV)  # H in [0, 360)
-    hsv[..., 0] = (hsv[..., 0] + 360.0 * hue_shift) % 360.0
-    hsv[..., 1] = np.clip(hsv[..., 1] * saturation_scale, 0.0, 1.0)
-    hsv[..., 2] = np.clip(hsv[..., 2] * exposure_scale, 0.0, 1.0)
-    out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
-    return np.clip(out * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    saturation / value multiplied by the scales (clipped). Works in OpenCV's 8-bit HSV with
+    lookup tables (hue in 2-degree steps): several times faster than float HSV."""
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)  # H in [0, 180)
+    k = np.arange(256, dtype=np.float64)
+    lut = np.stack(
+        [
+            np.mod(np.round(k + 180.0 * hue_shift), 180),
+            np.clip(np.round(k * saturation_scale), 0, 255),
+            np.clip(np.round(k * exposure_scale), 0, 255),
+        ],
+        axis=-1,
+    )
+    hsv = cv2.LUT(hsv, lut.astype(np.uint8)[None])
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 
 
 def replace_background(
@@ -279,7 +295,9 @@ class Augmenter:
     max_occluders: int = 2
     occluder_scale: tuple[float, float] = (0.3, 0.8)  # of the occluded object's bbox size
     object_occluder_prob: float = 0.5  # share of occluders that are object crops (with dataset)
+    crop_cache_size: int = 4096  # images whose object crops are kept in memory
     _backgrounds: BackgroundSource = field(init=False, repr=False)
+    _crop_cache: dict = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self):
         self._backgrounds = BackgroundSource(self.background_dir)
@@ -308,6 +326,17 @@ class Augmenter:
         )
         return replace(sample, rgb=rgb)
 
+    def _object_crops(self, dataset: Any, index: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Object crops of dataset[index], cached (loading an image costs more than the rest of
+        the augmentation); the cache does not change results, only how fast they come."""
+        key = (id(dataset), index)
+        crops = self._crop_cache.get(key)
+        if crops is None:
+            crops = _object_crops(dataset[index])
+            if len(self._crop_cache) < self.crop_cache_size:
+                self._crop_cache[key] = crops
+        return crops
+
     def _occluder(self, rng, sample: Sample, dataset: Any):
         """One patch centred on a random visible pixel of a random visible instance of
         `sample`, or None if no instance is visible."""
@@ -322,7 +351,9 @@ class Augmenter:
         size = max(4, int(rng.uniform(*self.occluder_scale) * max(bw, bh)))
         patch = None
         if dataset is not None and len(dataset) and rng.random() < self.object_occluder_prob:
-            patch = _object_crop(rng, dataset[int(rng.integers(len(dataset)))], size)
+            crops = self._object_crops(dataset, int(rng.integers(len(dataset))))
+            if crops:
+                patch = _scaled(*crops[int(rng.integers(len(crops)))], size)
         if patch is None:
             patch = random_shape_occluder(rng, size)
         rgb, alpha = patch
@@ -330,20 +361,29 @@ class Augmenter:
         return rgb, alpha, top_left
 
 
-def _object_crop(rng, other: Sample, size: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """The visible pixels of a random well-visible instance of another image, scaled so its
-    longer side is `size`; None if that image has no such instance."""
+def _object_crops(other: Sample) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(rgb, alpha) bounding-box crops of the well-visible instances (visib_fract > 0.3) of an
+    image, its visible pixels as alpha."""
     inst = other.instances
     if inst.mask_visib is None:
-        return None
-    good = np.flatnonzero((inst.visib_fract > 0.3) & (inst.bbox_visib[:, 2] > 2))
-    if not len(good):
-        return None
-    k = int(good[rng.integers(len(good))])
-    x, y, bw, bh = (int(v) for v in inst.bbox_visib[k])
-    s = size / max(bw, bh)
-    out_wh = (max(1, int(round(bw * s))), max(1, int(round(bh * s))))
-    rgb = cv2.resize(other.rgb[y : y + bh, x : x + bw], out_wh, interpolation=cv2.INTER_LINEAR)
-    m = inst.mask_visib[k, y : y + bh, x : x + bw].view(np.uint8)
-    alpha = cv2.resize(m, out_wh, interpolation=cv2.INTER_NEAREST) > 0
+        return []
+    out = []
+    for k in np.flatnonzero((inst.visib_fract > 0.3) & (inst.bbox_visib[:, 2] > 2)):
+        x, y, bw, bh = (int(v) for v in inst.bbox_visib[k])
+        out.append(
+            (
+                other.rgb[y : y + bh, x : x + bw].copy(),
+                inst.mask_visib[k, y : y + bh, x : x + bw].copy(),
+            )
+        )
+    return out
+
+
+def _scaled(rgb: np.ndarray, alpha: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """A crop resized so that its longer side is `size` pixels."""
+    h, w = alpha.shape
+    s = size / max(h, w)
+    out_wh = (max(1, int(round(w * s))), max(1, int(round(h * s))))
+    rgb = cv2.resize(rgb, out_wh, interpolation=cv2.INTER_LINEAR)
+    alpha = cv2.resize(alpha.view(np.uint8), out_wh, interpolation=cv2.INTER_NEAREST) > 0
     return rgb, alpha
