@@ -157,3 +157,19 @@ def test_relative_pose_targets_invert_the_marn_update():
     ref = Rotation.from_matrix(R_tgt.astype(np.float64) @ np.swapaxes(R_src, 1, 2)).as_quat()
     ref = np.where(ref[:, 3:] < 0, -ref, ref)[:, [3, 0, 1, 2]]
     np.testing.assert_allclose(dq, ref, atol=1e-5)
+
+
+def test_ppn_targets_decode_back_to_the_centres():
+    """decode.cell_center_px (the inference side) recovers the centres from the targets."""
+    from jaxpose import decode
+
+    rng = np.random.default_rng(4)
+    n = 5
+    t = np.column_stack([rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(0.5, 1.0, n)])
+    R = np.tile(np.eye(3), (n, 1, 1))
+    K416 = _k416()
+    out = targets.ppn_targets(np.arange(n), R, t, K416, n)
+    centres = np.asarray(decode.cell_center_px(out["offset"][None]))[0]  # (S, S, C, 2)
+    for k in range(n):
+        c = (K416.astype(np.float64) @ t[k])[:2] / t[k, 2]
+        np.testing.assert_allclose(centres[out["cell_mask"][..., k], k][0], c, atol=1e-3)

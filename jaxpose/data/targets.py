@@ -41,7 +41,10 @@ PPN_INPUT_HW = (416, 416)
 def _cpu_fns():
     """Geometry helpers jitted for the host CPU: targets are built in loader threads and must
     not touch (or wait for) the accelerator."""
-    cpu = jax.devices("cpu")[0]
+    try:
+        cpu = jax.devices("cpu")[0]
+    except RuntimeError:  # JAX_PLATFORMS without cpu: run where JAX runs
+        cpu = jax.devices()[0]
     quat = jax.jit(geometry.rotmat_to_quat)
     center = jax.jit(geometry.center_from_translation)
     resize = jax.jit(geometry.intrinsics_for_resize)
