@@ -76,14 +76,28 @@ def add(R_est, t_est, R_gt, t_gt, points) -> float:
     return float(np.mean(np.linalg.norm(_transform(R_e, t_e, p) - _transform(R_g, t_g, p), axis=1)))
 
 
-def nearest_neighbor_distances(queries, references, chunk_size: int | None = None) -> np.ndarray:
+def _kdtree():
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:  # scipy is optional at runtime
+        return None
+    return cKDTree
+
+
+def nearest_neighbor_distances(
+    queries, references, chunk_size: int | None = None, method: str = "auto"
+) -> np.ndarray:
     """Exact distance `(Nq,)` from each query point `(Nq, 3)` to its nearest reference `(Nr, 3)`.
 
-    Brute force over chunks of `chunk_size` queries (default: as many as keep one chunk x Nr
-    float64 matrix at 32 MiB), so peak memory is O(chunk_size * Nr), not O(Nq * Nr): about
-    100 MB for 10,000 x 10,000 points. The nearest reference is found with the expanded
-    |q - r|^2 = |q|^2 - 2 q.r + |r|^2 on centred points, and its distance recomputed directly.
+    method "brute": brute force over chunks of `chunk_size` queries (default: as many as keep
+    one chunk x Nr float64 matrix at 32 MiB), so peak memory is O(chunk_size * Nr), not
+    O(Nq * Nr): about 33 MiB for 10,000 x 10,000 points (about 1 s on one core). The nearest
+    reference is found with the expanded |q - r|^2 = |q|^2 - 2 q.r + |r|^2 on centred points
+    and its distance recomputed directly. method "kdtree": scipy's cKDTree (exact as well,
+    ~20 ms for 10,000 x 10,000). "auto" (default) takes the KD-tree when scipy is installed.
     """
+    if method not in ("auto", "brute", "kdtree"):
+        raise ValueError(f"method: expected 'auto', 'brute' or 'kdtree', got {method!r}")
     q = np.asarray(queries, np.float64)
     r = np.asarray(references, np.float64)
     if q.ndim != 2 or q.shape[1] != 3:
@@ -94,6 +108,11 @@ def nearest_neighbor_distances(queries, references, chunk_size: int | None = Non
         chunk_size = max(1, _NN_CHUNK_ELEMENTS // r.shape[0])
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    tree = _kdtree() if method != "brute" else None
+    if method == "kdtree" and tree is None:
+        raise ImportError("method='kdtree' needs scipy (pip install scipy)")
+    if tree is not None:
+        return np.asarray(tree(r).query(q, k=1)[0], np.float64)
     centre = r.mean(axis=0)
     q = q - centre
     r = r - centre
@@ -111,14 +130,17 @@ def nearest_neighbor_distances(queries, references, chunk_size: int | None = Non
     return out
 
 
-def adds(R_est, t_est, R_gt, t_gt, points, chunk_size: int | None = None) -> float:
+def adds(
+    R_est, t_est, R_gt, t_gt, points, chunk_size: int | None = None, method: str = "auto"
+) -> float:
     """ADD-S (bop_toolkit `adi`): mean over GT-posed points of the distance to the nearest
-    estimate-posed point, metres. Exact; memory bounded by `chunk_size` (see
-    `nearest_neighbor_distances`)."""
+    estimate-posed point, metres. Exact; see `nearest_neighbor_distances` for `method` and
+    the memory bound that `chunk_size` sets."""
     R_e, t_e = _pose(R_est, t_est, "estimate")
     R_g, t_g = _pose(R_gt, t_gt, "ground truth")
     p = _points(points)
-    d = nearest_neighbor_distances(_transform(R_g, t_g, p), _transform(R_e, t_e, p), chunk_size)
+    gt, est = _transform(R_g, t_g, p), _transform(R_e, t_e, p)
+    d = nearest_neighbor_distances(gt, est, chunk_size, method)
     return float(np.mean(d))
 
 
@@ -371,6 +393,7 @@ class MetricAccumulator:
 
     `update` takes a batch of ground-truth instances with the matched estimates (numpy or jax
     arrays); `found=False` marks a miss (error inf). `add_errors` takes precomputed errors.
+    chunk_size / nn_method: the ADD-S nearest-neighbour search (`nearest_neighbor_distances`).
     """
 
     def __init__(
@@ -381,6 +404,7 @@ class MetricAccumulator:
         threshold_px: float = 5.0,
         auc_max_m: float = 0.1,
         chunk_size: int | None = None,
+        nn_method: str = "auto",
     ):
         self.objects = list(objects)
         ids = [o.obj_id for o in self.objects]
@@ -392,6 +416,7 @@ class MetricAccumulator:
         self.threshold_px = threshold_px
         self.auc_max_m = auc_max_m
         self.chunk_size = chunk_size
+        self.nn_method = nn_method
         self._errors = {o.obj_id: _Errors() for o in self.objects}
 
     def _object(self, obj_id: int) -> EvalObject:
@@ -430,7 +455,7 @@ class MetricAccumulator:
             self.add_errors(
                 obj.obj_id,
                 add(*pose, obj.points_m),
-                adds(*pose, obj.points_m, chunk_size=self.chunk_size),
+                adds(*pose, obj.points_m, self.chunk_size, self.nn_method),
                 proj2d(*pose, K[b], obj.points_m, symmetries=syms),
             )
 

@@ -48,13 +48,14 @@ def test_adds_matches_brute_force_and_kdtree_in_gt_to_estimate_direction():
     est = pts @ R_e.T + t_e
     brute = np.mean([np.min(np.linalg.norm(est - g, axis=1)) for g in gt])
     kd = np.mean(cKDTree(est).query(gt, k=1)[0])
-    val = m.adds(R_e, t_e, R_g, t_g, pts, chunk_size=37)
+    val = m.adds(R_e, t_e, R_g, t_g, pts, chunk_size=37, method="brute")
     assert val == pytest.approx(brute, rel=1e-10)
     assert val == pytest.approx(kd, rel=1e-10)
     # The opposite direction is a different number on an asymmetric cloud: direction matters.
     other = np.mean(cKDTree(gt).query(est, k=1)[0])
     assert abs(other - val) > 1e-6
-    assert m.adds(R_e, t_e, R_g, t_g, pts) == pytest.approx(val, rel=1e-12)  # default chunks
+    assert m.adds(R_e, t_e, R_g, t_g, pts, method="brute") == pytest.approx(val, rel=1e-12)
+    assert m.adds(R_e, t_e, R_g, t_g, pts, method="kdtree") == pytest.approx(brute, rel=1e-12)
     # A symmetric object rotated by its symmetry has ADD-S ~ 0 but a large ADD.
     sym_pts = np.concatenate([pts, pts * np.array([-1, -1, 1])])
     R_flip = R_g @ np.diag([-1.0, -1.0, 1.0])
@@ -67,7 +68,7 @@ def test_nearest_neighbor_distances_10k_by_10k_is_exact_and_memory_bounded():
     a = rng.normal(size=(10_000, 3)) * 0.05 + np.array([0.0, 0.0, 0.8])
     b = a @ Rotation.from_rotvec([0.1, 0.2, 0.3]).as_matrix().T + 0.01
     tracemalloc.start()
-    d = m.nearest_neighbor_distances(a, b)
+    d = m.nearest_neighbor_distances(a, b, method="brute")
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert peak < 300 * 2**20, f"peak {peak / 2**20:.0f} MiB"  # 10k x 10k float64 would be 763 MiB
@@ -81,7 +82,7 @@ def test_nearest_neighbor_chunk_size_bounds_memory():
 
     def peak(chunk):
         tracemalloc.start()
-        out = m.nearest_neighbor_distances(a, b, chunk_size=chunk)
+        out = m.nearest_neighbor_distances(a, b, chunk_size=chunk, method="brute")
         _, p = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         return out, p
@@ -93,6 +94,8 @@ def test_nearest_neighbor_chunk_size_bounds_memory():
     assert p_small < 3 * 100 * 3000 * 8 + 2**20
     with pytest.raises(ValueError, match="chunk_size"):
         m.nearest_neighbor_distances(a, b, chunk_size=0)
+    with pytest.raises(ValueError, match="method"):
+        m.nearest_neighbor_distances(a, b, method="approx")
 
 
 def _np_proj(K, x):
@@ -198,6 +201,9 @@ def test_accumulator_tables_match_manual_computation():
     acc.update(obj_ids[7:], R_e[7:], t_e[7:], R_g[7:], t_g[7:], K, found=found[7:])
     table = acc.table()
     assert [r.name for r in table.objects] == ["ape", "eggbox"]  # glue has no instances
+    brute = m.MetricAccumulator(objs, chunk_size=64, nn_method="brute")
+    brute.update(obj_ids, R_e, t_e, R_g, t_g, K, found=found)
+    np.testing.assert_allclose(brute.errors(10)["adds"], acc.errors(10)["adds"], rtol=1e-10)
     rows = {r.obj_id: r for r in table.objects}
     pooled_add_s, pooled_thr, pooled_proj = [], [], []
     for o in objs[:2]:
