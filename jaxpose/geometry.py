@@ -268,7 +268,8 @@ def project_points(K: ArrayLike, x_cam: ArrayLike, eps: float = DEPTH_EPS_M) -> 
 
     Returns:
       uv: `(..., N, 2)` pixel coordinates (x right, y down, pixel centres at integers). For
-        z <= eps the depth is replaced by eps, so uv stays finite (and continuous in x, y).
+        z <= eps the depth is replaced by eps, so uv stays finite (possibly huge, and with no
+        meaning: mask it with `valid`).
       valid: `(..., N)` bool, z > eps.
     """
     K, x_cam = _float(K), _float(x_cam)

@@ -421,6 +421,24 @@ def test_degenerate_inputs_have_finite_values_and_gradients():
         assert np.all(np.isfinite(np.asarray(gr))), i
 
 
+def test_empty_batches_keep_their_shapes():
+    @jax.jit
+    def empty(q, R, t, K, c):
+        return (
+            g.quat_to_rotmat(q),
+            g.rotmat_to_quat(R),
+            g.marn_update(R, t, q, c, t[:, 2], K),
+            g.rotation_error_deg(R, R),
+            g.project_box(K, R, t, g.box_corners(t, t + 1.0)),
+            g.translation_from_center(c, t[:, 2], K),
+        )
+
+    z = np.zeros
+    out = empty(z((0, 4)), z((0, 3, 3)), z((0, 3)), z((0, 3, 3)), z((0, 2)))
+    shapes = [x.shape for x in jax.tree_util.tree_leaves(out)]
+    assert shapes == [(0, 3, 3), (0, 4), (0, 3, 3), (0, 3), (0,), (0, 8, 2), (0, 8), (0, 3)]
+
+
 def test_bad_shapes_raise_with_argument_name():
     with pytest.raises(ValueError, match="q"):
         g.quat_to_rotmat(np.zeros((3, 3)))
