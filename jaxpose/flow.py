@@ -113,7 +113,9 @@ def warp(
     """Flow-guided bilinear warp, eq. 2-3: ``F_w(x) = F_r(x + flow(x))``.
 
     Following the paper (and FlowNet2's warping layer) the feature map is sampled at the
-    position the flow points to, with the flow given on the output grid.
+    position the flow points to, with the flow given on the output grid. (With a flow from
+    render to image, sampling F_im would be the geometric inverse; the paper warps F_r, and the
+    flow net is trained end to end through this op, so we do as the paper.)
 
     Args:
       features: (B, H, W, C) feature map F_r, any float dtype (the output has this dtype).
