@@ -122,7 +122,8 @@ def _load_meshes(models_dir: str):
 
     objs = objects.builtin_objects()
     meshes = [renderers.load_mesh(Path(models_dir) / f"obj_{o.obj_id:06d}.ply") for o in objs]
-    diam = np.array([objects.models_info_entry(o)["diameter"] / 1000.0 for o in objs])
+    info = bop.load_models_info(Path(models_dir) / "models_info.json")
+    diam = np.array([info[o.obj_id].diameter_m for o in objs])
     return renderers.stack_meshes(meshes, num_points=16), diam
 
 
@@ -209,12 +210,12 @@ def render_scene(
     rgb, depth, cov = np.asarray(rgb[:n]), np.asarray(depth[:n]), np.asarray(cov[:n])
     z = np.where(cov, depth, np.inf)
     front = np.argmin(z, axis=0)
-    any_cov = cov.any(0)
     visib = cov & (front[None] == np.arange(n)[:, None, None])
-    rows, cols = np.indices((height, width))
-    image = np.where(any_cov[..., None], rgb[front, rows, cols], 0.0)
-    depth_img = np.where(any_cov, z.min(0), 0.0)
-    return image.astype(np.float32), depth_img.astype(np.float32), cov, visib
+    image = np.zeros((height, width, 3), np.float32)
+    for k in range(n):
+        image[visib[k]] = rgb[k][visib[k]]
+    depth_img = np.where(cov.any(0), z.min(0), 0.0)
+    return image, depth_img.astype(np.float32), cov, visib
 
 
 def _image(rng, cfg: SyntheticConfig, meshes, diam, K, backgrounds: BackgroundSource):
@@ -230,7 +231,7 @@ def _image(rng, cfg: SyntheticConfig, meshes, diam, K, backgrounds: BackgroundSo
     bg = backgrounds(rng, cfg.height, cfg.width).astype(np.float32) / 255.0
     img = np.where(mask.any(0)[..., None], rgb, bg)
     img = cv2.GaussianBlur(img, (0, 0), sigmaX=rng.uniform(0.3, 0.8))
-    img = img + rng.normal(0.0, 0.01, img.shape).astype(np.float32)
+    img += np.float32(0.01) * rng.standard_normal(img.shape, dtype=np.float32)
     img = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     return img, idx + 1, R, t, mask, visib, depth
 
