@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 Dtype = Any
-# torch's default for FlowNetS (kaiming_normal_) and torchvision ResNet (fan_out there).
+# He-normal (fan_in) init for the ReLU / leaky-ReLU convs (FlowNetPytorch uses kaiming_normal_).
 KAIMING_NORMAL = nn.initializers.kaiming_normal()
 
 

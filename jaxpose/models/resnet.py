@@ -12,11 +12,12 @@ resolution + 3x3 conv-BN-ReLU:
   stage 1: 1/32 -> 1/16, skip layer3, 256 ch
   stage 2: 1/16 -> 1/8,  skip layer2, 128 ch
   stage 3: 1/8  -> 1/4,  skip layer1, 64 ch
-  stage 4: 1/4  -> 1/1 (x4, to the input size), skip = the normalised input image, 64 ch
-followed by a linear 3x3 conv to d_em channels (the embedding, no activation). Bilinear
+  stage 4: 1/4  -> 1/1 (x4, to the input size), skip = the normalised input image, 32 ch
+followed by a linear 1x1 conv to d_em channels (the embedding, no activation). Bilinear
 up-sampling (rather than transpose convs) avoids checkerboard artefacts and resizes to the skip's
-exact size, so any input size works. The same module is applied to the real and rendered crop
-by the caller (shared weights).
+exact size, so any input size works. Stage 4 is narrow because it runs at full resolution: the
+embedding costs ~11.5 GFLOPs (XLA count) per 256 x 256 crop, 4.7 of them in the encoder.
+The same module is applied to the real and the rendered crop by the caller (shared weights).
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ class ResNet18Embedding(nn.Module):
             (feats["layer3"], 256),
             (feats["layer2"], 128),
             (feats["layer1"], 64),
-            (imagenet_normalize(x.astype(jnp.float32)).astype(self.dtype), 64),
+            (imagenet_normalize(x.astype(jnp.float32)).astype(self.dtype), 32),
         )
         y = feats["layer4"]
         for i, (skip, ch) in enumerate(skips, start=1):
