@@ -450,7 +450,9 @@ class BopDataset:
                 for g, e in enumerate(lists[k]):
                     parse_gt_entry(e, f"{gt_path} scene {scene_id} image {im_id} instance {g}")
             raise BopFormatError(f"{gt_path}: malformed records")  # not reached in practice
-        for r in np.flatnonzero(~np.isin(objs, list(self.models_info)))[:1]:
+        unknown = np.flatnonzero(~np.isin(objs, list(self.models_info)))
+        if len(unknown):
+            r = int(unknown[0])
             k = int(np.searchsorted(start, r, side="right") - 1)
             raise BopFormatError(
                 f"{gt_path} scene {scene_id} image {im_ids[k]} instance {r - start[k]}: unknown "
