@@ -164,7 +164,7 @@ def test_generated_dataset_loads_and_masks_match_the_renderer(tiny):
 
 def test_deterministic_and_idempotent(tiny, tmp_path):
     again = synthetic.ensure_dataset(tmp_path / "ds", **TINY)
-    for rel in ("train/000001/rgb/000001.png", "train/000000/scene_gt.json",
+    for rel in ("train/000001/rgb/000001.jpg", "train/000000/scene_gt.json",
                 "test/000000/mask_visib/000000_000000.png", "test_targets_bop19.json"):  # fmt: skip
         assert (again / rel).read_bytes() == (tiny / rel).read_bytes(), rel
     mtime = (again / "train/000000/scene_gt.json").stat().st_mtime_ns
@@ -176,8 +176,8 @@ def test_deterministic_and_idempotent(tiny, tmp_path):
     with pytest.raises(FileExistsError, match="not a complete jaxpose synthetic dataset"):
         synthetic.ensure_dataset(tmp_path / "foreign", **TINY)
     other = synthetic.ensure_dataset(tmp_path / "other", **{**TINY, "seed": 4, "num_scenes": 1})
-    assert (other / "train/000000/rgb/000000.png").read_bytes() != (
-        tiny / "train/000000/rgb/000000.png"
+    assert (other / "train/000000/rgb/000000.jpg").read_bytes() != (
+        tiny / "train/000000/rgb/000000.jpg"
     ).read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "foreign", "other"]
 

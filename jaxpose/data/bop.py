@@ -589,13 +589,16 @@ def _bbox(mask: np.ndarray) -> list[int]:
     return [int(xs[0]), int(ys[0]), int(xs[-1] - xs[0] + 1), int(ys[-1] - ys[0] + 1)]
 
 
-def _write_image(path: Path, image: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), image):
+def _write_image(path: Path, image: np.ndarray, params: list[int] | None = None) -> None:
+    if not cv2.imwrite(str(path), image, params or []):
         raise OSError(f"could not write {path}")
 
 
 class SceneWriter:
     """Writes one BOP scene folder: rgb/, depth/, mask/, mask_visib/ and the three JSON files.
+
+    rgb_format "png" (lossless) or "jpg" (as BOP's PBR splits: several times smaller and faster
+    to decode); masks and depth are always PNG.
 
     `add` writes an image's files at once; `close` (or leaving a `with` block) the JSON files.
     Poses go in through `format_gt_entry` (R row-wise, t in mm); scene_gt_info is computed from
@@ -603,11 +606,24 @@ class SceneWriter:
     px_count_all / px_count_valid (with valid depth) / px_count_visib and visib_fract.
     """
 
-    def __init__(self, split_dir: str | os.PathLike, scene_id: int, depth_scale: float = 0.1):
+    def __init__(
+        self,
+        split_dir: str | os.PathLike,
+        scene_id: int,
+        depth_scale: float = 0.1,
+        rgb_format: str = "png",
+        jpeg_quality: int = 95,
+    ):
+        if rgb_format not in ("png", "jpg"):
+            raise ValueError(f"rgb_format: expected 'png' or 'jpg', got {rgb_format!r}")
         self.path = Path(split_dir) / f"{scene_id:06d}"
         for sub in ("rgb", "depth", "mask", "mask_visib"):
             (self.path / sub).mkdir(parents=True, exist_ok=True)
         self.depth_scale = depth_scale
+        self.rgb_format = rgb_format
+        self._rgb_params = (
+            [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if rgb_format == "jpg" else []
+        )
         self.camera: dict[str, dict] = {}
         self.gt: dict[str, list] = {}
         self.gt_info: dict[str, list] = {}
@@ -627,7 +643,11 @@ class SceneWriter:
         """rgb uint8 (H, W, 3); K (3, 3); R (n, 3, 3), t_m (n, 3); mask / mask_visib bool
         (n, H, W) full and visible silhouettes; depth_m (H, W) metres (0 = no depth)."""
         stem = f"{im_id:06d}"
-        _write_image(self.path / "rgb" / f"{stem}.png", np.ascontiguousarray(rgb[..., ::-1]))
+        _write_image(
+            self.path / "rgb" / f"{stem}.{self.rgb_format}",
+            np.ascontiguousarray(rgb[..., ::-1]),
+            self._rgb_params,
+        )
         cam = {"cam_K": [float(x) for x in np.asarray(K, np.float64).ravel()]}
         if depth_m is not None:
             d = np.round(np.asarray(depth_m, np.float64) * 1000.0 / self.depth_scale)

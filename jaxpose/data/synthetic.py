@@ -11,9 +11,10 @@ so they occlude each other: `mask` is each object's full silhouette (the rendere
 a procedural texture, or a random crop of an image from --backgrounds (e.g. PASCAL VOC). A
 light blur and sensor noise finish the image. The camera is LINEMOD's (scaled to the size).
 
-Output: a BOP dataset (models/ + models_info.json, train/ and test/ scenes with rgb, depth,
-mask, mask_visib and the three JSON files, camera.json, test_targets_bop19.json) plus
-`jaxpose_synthetic.json` (the parameters). Deterministic: image (split, scene, image) uses
+Output: a BOP dataset (models/ + models_info.json; train/ and test/ scenes with rgb (JPEG by
+default, like BOP's PBR images; --rgb-format png for lossless), depth, mask, mask_visib and
+the three JSON files; camera.json, test_targets_bop19.json) plus `jaxpose_synthetic.json`
+(the parameters). Deterministic: image (split, scene, image) uses
 np.random.default_rng([seed, split, scene, image]), whatever the number of scenes.
 `ensure_dataset` creates the folder atomically (a temporary sibling, renamed when complete)
 and does nothing if it already holds the same dataset.
@@ -71,6 +72,7 @@ class SyntheticConfig:
     depth_range_m: tuple[float, float] = (0.5, 1.2)
     backgrounds: str | None = None
     min_visib_target: float = 0.1  # test_targets_bop19.json lists instances at least this visible
+    rgb_format: str = "jpg"  # "jpg" (quality 95, as BOP's PBR images) or "png" (lossless)
 
     def __post_init__(self):
         for name in ("num_scenes", "images_per_scene", "max_objects", "height", "width"):
@@ -81,6 +83,8 @@ class SyntheticConfig:
         lo, hi = self.depth_range_m
         if not 0 < lo <= hi:
             raise ValueError(f"depth_range_m: expected 0 < min <= max, got {self.depth_range_m}")
+        if self.rgb_format not in ("jpg", "png"):
+            raise ValueError(f"rgb_format: expected 'jpg' or 'png', got {self.rgb_format!r}")
 
     @property
     def K(self) -> np.ndarray:
@@ -258,7 +262,7 @@ def generate(
         rng = np.random.default_rng([cfg.seed, _SPLITS[split], scene, im])
         rgb, obj_ids, R, t, mask, visib, depth = _image(rng, cfg, meshes, diam, K, backgrounds)
         if (split, scene) not in writers:
-            writers[(split, scene)] = bop.SceneWriter(out / split, scene)
+            writers[(split, scene)] = bop.SceneWriter(out / split, scene, rgb_format=cfg.rgb_format)
         writers[(split, scene)].add(im, rgb, K, list(obj_ids), R, t, mask, visib, depth)
         if split == "test":
             fract = visib.sum((1, 2)) / np.maximum(mask.sum((1, 2)), 1)
@@ -317,6 +321,7 @@ def ensure_dataset(
     width: int = 640,
     backgrounds: str | None = None,
     depth_range_m: tuple[float, float] = (0.5, 1.2),
+    rgb_format: str = "jpg",
     progress: bool = True,
 ) -> Path:
     """The synthetic dataset at `path`, generated first if missing (see module docstring).
@@ -329,7 +334,7 @@ def ensure_dataset(
         num_scenes=num_scenes, images_per_scene=images_per_scene, num_test_scenes=num_test_scenes,
         max_objects=max_objects, seed=seed, height=height, width=width,
         depth_range_m=tuple(depth_range_m),
-        backgrounds=None if backgrounds is None else str(backgrounds),
+        backgrounds=None if backgrounds is None else str(backgrounds), rgb_format=rgb_format,
     )  # fmt: skip
     path = Path(path)
     if path.exists():
@@ -369,12 +374,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--depth-range", type=float, nargs=2, default=(0.5, 1.2), metavar=("MIN", "MAX"),
                    help="object depth range in metres")  # fmt: skip
+    p.add_argument("--rgb-format", choices=("jpg", "png"), default="jpg",
+                   help="rgb image files (masks and depth are always PNG)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
         path = ensure_dataset(
             a.out, a.scenes, a.images_per_scene, a.test_scenes, a.max_objects, a.seed, a.height,
-            a.width, a.backgrounds, tuple(a.depth_range), progress=not a.no_progress,
+            a.width, a.backgrounds, tuple(a.depth_range), a.rgb_format,
+            progress=not a.no_progress,
         )  # fmt: skip
     except (ValueError, FileExistsError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
