@@ -90,7 +90,8 @@ def _box(lo, hi, color: ColorFn, n: int = 6) -> _Part:
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     size = hi - lo
     verts, faces = [], []
-    # (origin corner, u axis, v axis) with u x v the outward normal.
+    # Each side spans origin + [0, 1] u + [0, 1] v with u x v its outward normal: e_{a+1} x
+    # e_{a+2} = e_a on the max side of axis a, swapped on the min side.
     for axis in range(3):
         u_ax, v_ax = (axis + 1) % 3, (axis + 2) % 3
         for side in (0, 1):
@@ -101,7 +102,6 @@ def _box(lo, hi, color: ColorFn, n: int = 6) -> _Part:
             u[u_ax], v[v_ax] = size[u_ax], size[v_ax]
             if not side:
                 u, v = v, u
-                origin = origin.copy()
             s = np.linspace(0.0, 1.0, n + 1)
             grid = origin + s[:, None, None] * u + s[None, :, None] * v
             faces.append(_grid_faces(n + 1, n + 1, sum(len(x) for x in verts)))
