@@ -13,14 +13,20 @@ lies from the pixel centres, which makes the image a continuous function of the 
    a *silhouette* edge. Reaching O's own triangle means there is no silhouette between F and O.
 2. The silhouette edge (a, b) crosses the segment at t = s(F) / (s(F) - s(O)),
    s(X) = cross(b - a, X - a), t in [0, 1] from F's centre. Along the pair's axis F's pixel is
-   covered by the front surface over a length 1/2 + t and O's over t - 1/2, so
-     t < 1/2:  C_F += (1/2 - t) (C_O - C_F)       else:  C_O += (t - 1/2) (C_F - C_O)
-   with C the colours before blending. Contributions of the (up to 4) pairs of a pixel add up.
-   The result is continuous when the edge crosses a pixel centre (the raster flips exactly when a
-   blend weight reaches 1/2), and d out / d t = C_F - C_O at the receiving pixel, so moving the
-   edge towards O increases the front colour there: correct-sign silhouette gradients w.r.t.
-   the edge's screen vertices (a, b), hence the pose. The colours get their gradients too.
-3. A coverage channel (1 where a triangle is visible, 0 elsewhere) blended the same way is the
+   covered by the front surface over a length 1/2 + t and O's over t - 1/2: if t < 1/2 the
+   front pixel F *receives* alpha = 1/2 - t of O's colour, else O receives alpha = t - 1/2 of
+   F's colour.
+3. A pixel receiving alphas alpha_d from several of its 4 pairs takes max_d alpha_d in total,
+   shared in proportion to alpha_d:  out = C + sum_d w_d (C_d - C),
+   w_d = alpha_d max(alpha) / sum(alpha), with C the colours before blending. For a straight
+   edge with unit normal n, max(alpha) equals the pixel's exact box-filter coverage,
+   1/2 - distance / max(|n_x|, |n_y|) (summing the pairs would count a diagonal edge twice),
+   and the result is continuous when the edge crosses a pixel centre: the raster flips exactly
+   when the largest incoming alpha reaches 1/2 and the new outgoing ones start at 1/2. So the
+   image is continuous in the vertex positions and d out / d t moves colour the right way:
+   correct-sign silhouette gradients w.r.t. the edge's screen vertices, hence the pose. The
+   colours get their gradients too.
+4. A coverage channel (1 where a triangle is visible, 0 elsewhere) blended the same way is the
    soft mask.
 
 Interior edges between triangles of the same smooth surface are not silhouettes and get no
@@ -59,8 +65,8 @@ def _gather_rows(table, idx):
     return jax.vmap(lambda tb, ib: tb[ib])(table, idx)
 
 
-def _pair_blend(image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
-    """Blend terms for pairs P -> Q: returns (delta_P, delta_Q), each (B, Np, C).
+def _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
+    """Silhouette crossings of pairs P -> Q: (hit bool, t float, front_is_p bool), each (B, Np).
 
     p_yx, q_yx: (Np, 2) int pixel coordinates. faces_b, nbr_b, opp_b: (B, F, 3) per crop.
     """
@@ -69,8 +75,6 @@ def _pair_blend(image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_y
     tq = tri_id[:, q_yx[:, 0], q_yx[:, 1]]
     zp = zbuf[:, p_yx[:, 0], p_yx[:, 1]]
     zq = zbuf[:, q_yx[:, 0], q_yx[:, 1]]
-    cp = image[:, p_yx[:, 0], p_yx[:, 1]]
-    cq = image[:, q_yx[:, 0], q_yx[:, 1]]
     front_p = (tp >= 0) & ~((tq >= 0) & (zq < zp))
     tf = jnp.where(front_p, tp, tq)
     to = jnp.where(front_p, tq, tp)
@@ -82,11 +86,10 @@ def _pair_blend(image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_y
     both = (tp >= 0) & (tq >= 0)
     adjacent = both & jnp.any(_gather_rows(nbr_b, jnp.maximum(tp, 0)) == tq[..., None], axis=-1)
     active = (tp != tq) & ~adjacent
-    cur = jnp.maximum(tf, 0)
-    hit = jnp.zeros_like(active)
-    t_hit = jnp.zeros(tp.shape, jnp.float32)
     xy = verts_scr[..., :2]
-    for _ in range(MAX_WALK):
+
+    def step(_, carry):
+        cur, active, hit, t_hit = carry
         fi = _gather_rows(faces_b, cur)  # (B, Np, 3)
         v = _gather_rows(xy, fi.reshape(num_b, -1)).reshape(*fi.shape, 2)
         ks = jnp.arange(3)
@@ -114,12 +117,11 @@ def _pair_blend(image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_y
         t_hit = jnp.where(new_hit, t_best, t_hit)
         active = go_on & ~silhouette
         cur = jnp.where(active, n, cur)
+        return cur, active, hit, t_hit
 
-    alpha = jnp.abs(t_hit - 0.5)
-    recv_p = front_p == (t_hit < 0.5)
-    delta_p = jnp.where((hit & recv_p)[..., None], alpha[..., None] * (cq - cp), 0.0)
-    delta_q = jnp.where((hit & ~recv_p)[..., None], alpha[..., None] * (cp - cq), 0.0)
-    return delta_p, delta_q
+    init = (jnp.maximum(tf, 0), active, jnp.zeros_like(active), jnp.zeros(tp.shape, jnp.float32))
+    _, _, hit, t_hit = jax.lax.fori_loop(0, MAX_WALK, step, init)
+    return hit, t_hit, front_p
 
 
 def antialias_reference(
@@ -133,27 +135,42 @@ def antialias_reference(
     obj_idx: jax.Array,
 ) -> jax.Array:
     """Pure-JAX ``antialias``; same arguments and result."""
-    num_b, height, width, num_c = image.shape
+    num_b, height, width, _ = image.shape
     faces_b, nbr_b, opp_b = faces[obj_idx], neighbors[obj_idx], opposite[obj_idx]
+    zbuf = jax.lax.stop_gradient(zbuf)
+
+    def pairs(ph, pw, step):
+        ys, xs = jnp.meshgrid(jnp.arange(ph), jnp.arange(pw), indexing="ij")
+        p = jnp.stack([ys.reshape(-1), xs.reshape(-1)], -1)
+        res = _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p, p + step)
+        return [a.reshape(num_b, ph, pw) for a in res]
+
+    horiz = pairs(height, width - 1, jnp.array([[0, 1]]))
+    vert = pairs(height - 1, width, jnp.array([[1, 0]]))
+    # direction d: 0 right / 1 down (pair stored at this pixel), 2 left / 3 up (at the neighbour)
+    pad = {
+        0: ((0, 0), (0, 0), (0, 1)),
+        1: ((0, 0), (0, 1), (0, 0)),
+        2: ((0, 0), (0, 0), (1, 0)),
+        3: ((0, 0), (1, 0), (0, 0)),
+    }
+    shift = {0: (0, 1), 1: (1, 0), 2: (0, -1), 3: (-1, 0)}
+    padded = jnp.pad(image, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
+    alphas, colors = [], []
+    for d in range(4):
+        hit, t, front_p = [jnp.pad(a, pad[d]) for a in (horiz if d in (0, 2) else vert)]
+        self_is_front = front_p == (d < 2)
+        recv = hit & (self_is_front == (t < 0.5))
+        alphas.append(jnp.where(recv, jnp.abs(t - 0.5), 0.0))
+        dy, dx = shift[d]
+        colors.append(padded[:, 1 + dy : 1 + dy + height, 1 + dx : 1 + dx + width])
+    alpha = jnp.stack(alphas, -1)  # (B, H, W, 4)
+    m = jnp.max(alpha, -1, keepdims=True)
+    s = jnp.sum(alpha, -1, keepdims=True)
+    w = alpha * m / jnp.where(s > 0.0, s, 1.0)
     out = image
-    ys, xs = jnp.meshgrid(jnp.arange(height), jnp.arange(width - 1), indexing="ij")
-    p = jnp.stack([ys.reshape(-1), xs.reshape(-1)], -1)
-    dp, dq = _pair_blend(
-        image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p, p + jnp.array([[0, 1]])
-    )
-    dp = dp.reshape(num_b, height, width - 1, num_c)
-    dq = dq.reshape(num_b, height, width - 1, num_c)
-    out = out + jnp.pad(dp, ((0, 0), (0, 0), (0, 1), (0, 0)))
-    out = out + jnp.pad(dq, ((0, 0), (0, 0), (1, 0), (0, 0)))
-    ys, xs = jnp.meshgrid(jnp.arange(height - 1), jnp.arange(width), indexing="ij")
-    p = jnp.stack([ys.reshape(-1), xs.reshape(-1)], -1)
-    dp, dq = _pair_blend(
-        image, tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p, p + jnp.array([[1, 0]])
-    )
-    dp = dp.reshape(num_b, height - 1, width, num_c)
-    dq = dq.reshape(num_b, height - 1, width, num_c)
-    out = out + jnp.pad(dp, ((0, 0), (0, 1), (0, 0), (0, 0)))
-    out = out + jnp.pad(dq, ((0, 0), (1, 0), (0, 0), (0, 0)))
+    for d in range(4):
+        out = out + w[..., d : d + 1] * (colors[d] - image)
     return out
 
 

@@ -31,7 +31,9 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-MAX_WALK = 4  # triangles visited from a pixel towards its neighbour when looking for a silhouette
+# Triangles visited from a pixel towards its neighbour when looking for a silhouette: near the
+# rim of a curved surface a pixel can span several foreshortened slivers.
+MAX_WALK = 16
 DEPTH_TIE_REL = 1e-6  # second raster pass: a triangle wins a pixel if within this of the z-buffer
 
 
@@ -670,29 +672,6 @@ def silhouette_pairs(
 
 
 @wp.func
-def pair_weight(
-    pair_t: wp.array4d(dtype=float),
-    pair_edge: wp.array4d(dtype=wp.vec3i),
-    b: int,
-    py: int,
-    px: int,
-    d: int,
-    self_is_p: bool,
-):
-    """Blend weights of the pair stored at pixel (py, px), slot d, for this pixel as receiver
-    (out_self += alpha (C_other - C_self)) and as donor (out_other += alpha (C_self - C_other))."""
-    t = pair_t[b, py, px, d]
-    if t < 0.0:
-        return 0.0, 0.0
-    front_is_p = pair_edge[b, py, px, d][2] == 1
-    front_receives = t < 0.5
-    alpha = wp.abs(t - 0.5)
-    if (front_is_p == self_is_p) == front_receives:
-        return alpha, 0.0
-    return 0.0, alpha
-
-
-@wp.func
 def pair_of(d: int, y: int, x: int, height: int, width: int):
     """Direction d: 0 right, 1 down (the pair is stored at this pixel, its P), 2 left, 3 up
     (stored at the neighbour; this pixel is Q). Returns (valid, oy, ox, py, px, slot)."""
@@ -705,6 +684,49 @@ def pair_of(d: int, y: int, x: int, height: int, width: int):
     return y > 0, y - 1, x, y - 1, x, 1
 
 
+@wp.func
+def receiver_alphas(
+    pair_t: wp.array4d(dtype=float),
+    pair_edge: wp.array4d(dtype=wp.vec3i),
+    b: int,
+    y: int,
+    x: int,
+):
+    """alpha_d = |t - 1/2| of the pair in direction d if this pixel is that pair's receiver
+    (the front pixel if t < 1/2, else the other one), 0 otherwise; and the mask of those pairs."""
+    height = pair_t.shape[1]
+    width = pair_t.shape[2]
+    alpha = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    recv = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    for d in range(4):
+        ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
+        if ok:
+            t = pair_t[b, py, px, slot]
+            if t >= 0.0:
+                front_is_p = pair_edge[b, py, px, slot][2] == 1
+                self_is_front = front_is_p == (d < 2)
+                if self_is_front == (t < 0.5):
+                    alpha[d] = wp.abs(t - 0.5)
+                    recv[d] = 1.0
+    return alpha, recv
+
+
+@wp.func
+def blend_weights(alpha: wp.vec4):
+    """w_d = alpha_d * max(alpha) / sum(alpha): the pixel takes max(alpha) of its neighbours'
+    colours in total, shared in proportion to alpha. Returns (w, max, sum, number of maxima)."""
+    m = wp.max(wp.max(alpha[0], alpha[1]), wp.max(alpha[2], alpha[3]))
+    s = alpha[0] + alpha[1] + alpha[2] + alpha[3]
+    n_max = float(0.0)
+    for d in range(4):
+        if alpha[d] == m:
+            n_max += 1.0
+    w = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    if s > 0.0:
+        w = alpha * (m / s)
+    return w, m, s, n_max
+
+
 @wp.kernel
 def antialias_fwd(
     image: wp.array4d(dtype=float),
@@ -713,7 +735,7 @@ def antialias_fwd(
     chunk: int,
     out: wp.array4d(dtype=float),
 ):
-    """out = image + sum over the 4 neighbour pairs of alpha (C_other - C_self) (gather form).
+    """out = image + sum_d w_d (C_neighbour_d - C_self) (gather form; see ``antialias.py``).
 
     Launch (B, H, ceil(W / chunk)).
     """
@@ -725,14 +747,15 @@ def antialias_fwd(
     for x in range(cx * chunk, x_end):
         for c in range(num_c):
             out[b, y, x, c] = image[b, y, x, c]
+        alpha, recv = receiver_alphas(pair_t, pair_edge, b, y, x)
+        if recv[0] + recv[1] + recv[2] + recv[3] == 0.0:
+            continue
+        w, m, s, n_max = blend_weights(alpha)
         for d in range(4):
-            ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
-            if not ok:
-                continue
-            alpha, _donor = pair_weight(pair_t, pair_edge, b, py, px, slot, d < 2)
-            if alpha > 0.0:
+            if w[d] > 0.0:
+                ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
                 for c in range(num_c):
-                    out[b, y, x, c] = out[b, y, x, c] + alpha * (
+                    out[b, y, x, c] = out[b, y, x, c] + w[d] * (
                         image[b, oy, ox, c] - image[b, y, x, c]
                     )
 
@@ -762,8 +785,9 @@ def antialias_bwd(
     g_verts: wp.array2d(dtype=wp.vec3),
     g_image: wp.array4d(dtype=float),
 ):
-    """Adjoint of antialias_fwd: g_image in gather form; g_verts (starts at 0) gets each pair's
-    crossing gradient once, from the pixel that stores the pair."""
+    """Adjoint of antialias_fwd. g_image in gather form (this pixel as receiver, and as donor
+    to each neighbour that receives from it); each pair's crossing gradient goes to g_verts
+    (starts at 0) once, from its receiver."""
     b, y, cx = wp.tid()
     num_c = image.shape[3]
     height = image.shape[1]
@@ -772,45 +796,62 @@ def antialias_bwd(
     for x in range(cx * chunk, x_end):
         for c in range(num_c):
             g_image[b, y, x, c] = g_out[b, y, x, c]
+        # as donor: neighbour r takes w_r[back] of this pixel's colour
         for d in range(4):
             ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
             if not ok:
                 continue
-            t = pair_t[b, py, px, slot]
-            if t < 0.0:
+            if pair_t[b, py, px, slot] < 0.0:
                 continue
-            alpha_recv, alpha_donor = pair_weight(pair_t, pair_edge, b, py, px, slot, d < 2)
+            alpha_r, recv_r = receiver_alphas(pair_t, pair_edge, b, oy, ox)
+            back = (d + 2) % 4
+            if recv_r[back] == 0.0:
+                continue
+            w_r, m_r, s_r, n_r = blend_weights(alpha_r)
             for c in range(num_c):
-                g_image[b, y, x, c] = (
-                    g_image[b, y, x, c]
-                    - alpha_recv * g_out[b, y, x, c]
-                    + alpha_donor * g_out[b, oy, ox, c]
-                )
-            if d < 2:
-                # Receiver r, donor d: out_r += |t - 1/2| (C_d - C_r), and the front pixel
-                # receives iff t < 1/2, so dL/dt = sum_c g_r (C_front - C_other) in both cases.
-                edge = pair_edge[b, y, x, slot]
-                front_y = y
-                front_x = x
-                other_y = oy
-                other_x = ox
-                if edge[2] == 0:
-                    front_y = oy
-                    front_x = ox
-                    other_y = y
-                    other_x = x
-                recv_y = other_y
-                recv_x = other_x
-                if t < 0.5:
-                    recv_y = front_y
-                    recv_x = front_x
-                gt = float(0.0)
+                g_image[b, y, x, c] = g_image[b, y, x, c] + w_r[back] * g_out[b, oy, ox, c]
+        # as receiver
+        alpha, recv = receiver_alphas(pair_t, pair_edge, b, y, x)
+        if recv[0] + recv[1] + recv[2] + recv[3] == 0.0:
+            continue
+        w, m, s, n_max = blend_weights(alpha)
+        g_w = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        for d in range(4):
+            if recv[d] != 0.0:
+                ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
+                gw = float(0.0)
                 for c in range(num_c):
-                    gt += g_out[b, recv_y, recv_x, c] * (
-                        image[b, front_y, front_x, c] - image[b, other_y, other_x, c]
-                    )
-                pf = wp.vec2(float(front_x), float(front_y))
-                po = wp.vec2(float(other_x), float(other_y))
-                ga, gb = crossing_grad(xy(verts[b, edge[0]]), xy(verts[b, edge[1]]), pf, po, gt)
-                wp.atomic_add(g_verts, b, edge[0], wp.vec3(ga[0], ga[1], 0.0))
-                wp.atomic_add(g_verts, b, edge[1], wp.vec3(gb[0], gb[1], 0.0))
+                    gw += g_out[b, y, x, c] * (image[b, oy, ox, c] - image[b, y, x, c])
+                    g_image[b, y, x, c] = g_image[b, y, x, c] - w[d] * g_out[b, y, x, c]
+                g_w[d] = gw
+        if s <= 0.0:
+            continue
+        # w_d = alpha_d m / s:  dL/dalpha_j = g_w_j m / s - <g_w, alpha> m / s^2
+        #                                     + [alpha_j is a maximum] <g_w, alpha> / (s n_max)
+        ga_dot = wp.dot(g_w, alpha)
+        for d in range(4):
+            if recv[d] == 0.0:
+                continue
+            g_alpha = g_w[d] * m / s - ga_dot * m / (s * s)
+            if alpha[d] == m:
+                g_alpha += ga_dot / (s * n_max)
+            ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
+            t = pair_t[b, py, px, slot]
+            g_t = g_alpha
+            if t < 0.5:
+                g_t = -g_alpha
+            edge = pair_edge[b, py, px, slot]
+            front_y = py
+            front_x = px
+            other_y = py + slot
+            other_x = px + 1 - slot
+            if edge[2] == 0:
+                front_y = other_y
+                front_x = other_x
+                other_y = py
+                other_x = px
+            pf = wp.vec2(float(front_x), float(front_y))
+            po = wp.vec2(float(other_x), float(other_y))
+            ga, gb = crossing_grad(xy(verts[b, edge[0]]), xy(verts[b, edge[1]]), pf, po, g_t)
+            wp.atomic_add(g_verts, b, edge[0], wp.vec3(ga[0], ga[1], 0.0))
+            wp.atomic_add(g_verts, b, edge[1], wp.vec3(gb[0], gb[1], 0.0))
