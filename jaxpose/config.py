@@ -110,7 +110,7 @@ class TrainConfig:
     train_iterations: int = 2  # refinement iterations unrolled in training
     nan_policy: str = "skip"  # skip | stop: what a non-finite loss does
     log_every: int = 10
-    eval_every: int = 500
+    eval_every: int = 500  # 0: no evaluation during training
     checkpoint_every: int = 200
     keep_checkpoints: int = 3
     distributed: bool = False  # call jax.distributed.initialize() (multi-host)
@@ -261,13 +261,20 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
 
 def resolve_config_path(name: str) -> Path:
     """`configs/tiny`, `configs/tiny.py` or `tiny` -> the config file's path."""
-    candidates = [Path(name), Path(name + ".py"), Path("configs") / name, Path("configs") / (name + ".py")]
+    candidates = [
+        Path(name),
+        Path(name + ".py"),
+        Path("configs") / name,
+        Path("configs") / (name + ".py"),
+    ]
     repo_configs = Path(__file__).resolve().parent.parent / "configs"
     candidates += [repo_configs / Path(name).name, repo_configs / (Path(name).name + ".py")]
     for c in candidates:
         if c.is_file() and c.suffix == ".py":
             return c
-    raise ConfigError(f"config {name!r} not found (looked for {', '.join(map(str, candidates[:4]))})")
+    raise ConfigError(
+        f"config {name!r} not found (looked for {', '.join(map(str, candidates[:4]))})"
+    )
 
 
 def load_config(name: str, overrides: list[str] | None = None) -> Config:

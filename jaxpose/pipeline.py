@@ -16,6 +16,7 @@ camera) come back finite with `valid=False`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -30,7 +31,7 @@ from jaxpose.models.marn import MARN
 from jaxpose.models.ppn import PPN
 from renderers import MeshBatch, render
 
-PPN_INPUT = 416  # YOLOv2 input side; grid S = PPN_INPUT / 32 = 13
+PPN_INPUT = decode.PPN_IMAGE_SIZE  # YOLOv2 input side 416; grid S = 416 / 32 = 13
 
 
 @struct.dataclass
@@ -125,10 +126,9 @@ class PoseModel:
         s = self.cfg.pipeline.crop_size
         image = jnp.zeros((1, PPN_INPUT, PPN_INPUT, 3), jnp.float32)
         crop = jnp.zeros((1, s, s, 3), jnp.float32)
-        return {
-            "ppn": dict(self.ppn.init(k_ppn, image, train=False)),
-            "marn": dict(self.marn.init(k_marn, crop, crop, train=False)),
-        }
+        init_ppn = jax.jit(functools.partial(self.ppn.init, train=False))
+        init_marn = jax.jit(functools.partial(self.marn.init, train=False))
+        return {"ppn": dict(init_ppn(k_ppn, image)), "marn": dict(init_marn(k_marn, crop, crop))}
 
 
 def _apply(module, variables, *args, train: bool):
@@ -151,7 +151,9 @@ def prepare_ppn_input(images: jax.Array, K: jax.Array) -> tuple[jax.Array, jax.A
     return resized, K_416
 
 
-def sanitize_pose(R: jax.Array, t: jax.Array, min_t_z_m: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+def sanitize_pose(
+    R: jax.Array, t: jax.Array, min_t_z_m: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Replace non-finite or behind-camera poses by a finite placeholder; return a mask.
 
     R (..., 3, 3), t (..., 3) -> (R, t, ok (...)): R = identity, t = (0, 0, 1 m) where not ok.
@@ -259,12 +261,19 @@ def refine(
             stop_gradient=p.stop_gradient_render,
         ).rgb
         out, variables = _apply(model.marn, variables, rendered, real, train=train)
-        R_new, t_new = bounded_update(R, t, jax.tree.map(lambda x: x.reshape(b, d, *x.shape[1:]), out), K_inst, cfg)
+        R_new, t_new = bounded_update(
+            R, t, jax.tree.map(lambda x: x.reshape(b, d, *x.shape[1:]), out), K_inst, cfg
+        )
         R_new, t_new, ok = sanitize_pose(R_new, t_new, p.min_t_z_m)
         attn = out.get("attention")
         if attn is None:
             attn = jnp.zeros((n, 1, 1, 1), jnp.float32)
-        return (R_new, t_new, variables), (R_new, t_new, attn.astype(jnp.float32), ok & in_view)
+        return (R_new, t_new, variables), (
+            R_new,
+            t_new,
+            attn.astype(jnp.float32),
+            ok.reshape(n) & in_view,
+        )
 
     (_, _, marn_variables), (R_seq, t_seq, attn_seq, ok_seq) = jax.lax.scan(
         step, (R0, t0, marn_variables), None, length=iterations
@@ -333,14 +342,29 @@ def check_images(images: Any, height: int | None = None, width: int | None = Non
     dtype = getattr(images, "dtype", None)
     if len(shape) != 4 or shape[-1] != 3:
         raise ValueError(f"images: expected shape (B, H, W, 3) RGB, got {shape}")
-    if dtype is None or not (
-        jnp.issubdtype(dtype, jnp.floating) or jnp.dtype(dtype) == jnp.uint8
-    ):
+    if dtype is None or not (jnp.issubdtype(dtype, jnp.floating) or jnp.dtype(dtype) == jnp.uint8):
         raise ValueError(f"images: expected uint8 or float dtype, got {dtype}")
     if height is not None and (shape[1], shape[2]) != (height, width):
         raise ValueError(
             f"images: expected {height} x {width} images (the camera's size), got {shape[1]} x {shape[2]}"
         )
+
+
+@functools.cache
+def jitted_estimator(model: PoseModel, iterations: int) -> Callable[..., Poses]:
+    """`(variables, objects, K (3, 3) or (B, 3, 3), images) -> Poses`, jitted once per model.
+
+    Cached on the (hashable, static) model and iteration count, so estimators made for new
+    variables or cameras reuse the compiled function.
+    """
+
+    @jax.jit
+    def run(variables, objects, K, images):
+        images = _as_float_images(images)
+        K_b = jnp.broadcast_to(K, (images.shape[0], 3, 3))
+        return estimate_poses(model, variables, objects, images, K_b, iterations)
+
+    return run
 
 
 def make_estimator(
@@ -369,15 +393,10 @@ def make_estimator(
     model = PoseModel(cfg=config, num_classes=objects.num_classes)
     iterations = config.pipeline.iterations if iterations is None else iterations
     K = jnp.asarray(K)
-
-    @jax.jit
-    def _estimate(variables, objects, K, images):
-        images = _as_float_images(images)
-        K_b = jnp.broadcast_to(K, (images.shape[0], 3, 3))
-        return estimate_poses(model, variables, objects, images, K_b, iterations)
+    run = jitted_estimator(model, iterations)
 
     def estimate(images: jax.Array) -> Poses:
         check_images(images, height, width)
-        return _estimate(variables, objects, K, images)
+        return run(variables, objects, K, images)
 
     return estimate

@@ -21,10 +21,7 @@ resumed run repeats exactly the batches and keys of an uninterrupted one.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import math
-import os
 import shutil
 import sys
 import time
@@ -39,7 +36,7 @@ import orbax.checkpoint as ocp
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxpose import geometry, losses
+from jaxpose import decode, geometry, losses
 from jaxpose.config import Config, ConfigError, load_config, to_dict
 from jaxpose.data.targets import perturb_pose
 from jaxpose.pipeline import (
@@ -72,15 +69,22 @@ def with_params(variables: Any, params: dict[str, Any]) -> Any:
 def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
     t = cfg.train
     total = max(total_steps(cfg, steps_per_epoch), 1)
-    warmup = min(t.warmup_steps, max(total - 1, 0))
+    warmup = max(min(t.warmup_steps, total - 1), 1)
     if t.schedule == "cosine":
         schedule = optax.warmup_cosine_decay_schedule(
-            0.0, t.learning_rate, max(warmup, 1), max(total, warmup + 1), t.learning_rate * 0.01
+            t.learning_rate / warmup,
+            t.learning_rate,
+            warmup,
+            max(total, warmup + 1),
+            t.learning_rate * 0.01,
         )
     else:
         schedule = optax.join_schedules(
-            [optax.linear_schedule(0.0, t.learning_rate, max(warmup, 1)), optax.constant_schedule(t.learning_rate)],
-            [max(warmup, 1)],
+            [
+                optax.linear_schedule(t.learning_rate / warmup, t.learning_rate, warmup),
+                optax.constant_schedule(t.learning_rate),
+            ],
+            [warmup],
         )
     return optax.chain(optax.clip_by_global_norm(t.grad_clip_norm), optax.adam(schedule))
 
@@ -89,7 +93,9 @@ def total_steps(cfg: Config, steps_per_epoch: int) -> int:
     return cfg.train.steps if cfg.train.steps > 0 else cfg.train.epochs * steps_per_epoch
 
 
-def create_train_state(model: PoseModel, optimizer: optax.GradientTransformation, key: jax.Array) -> TrainState:
+def create_train_state(
+    model: PoseModel, optimizer: optax.GradientTransformation, key: jax.Array
+) -> TrainState:
     variables = model.init(key)
     return TrainState(
         variables=variables,
@@ -104,20 +110,19 @@ def ppn_pose_at_cells(
     """PPN's pose at the cell responsible for each ground-truth instance.
 
     out: PPN outputs (B, S, S, C, ...); K_416 (B, 3, 3); t_gt (B, O, 3); obj_idx (B, O).
-    The responsible cell holds the projected object centre (row i = floor(c_y / cell),
-    col j = floor(c_x / cell), clipped to the grid), the convention of `data.targets`.
-    Returns R (B, O, 3, 3), t (B, O, 3) in the camera of K_416 (the input camera).
+    The responsible cell holds the projected object centre (`decode.center_to_cell`, the
+    convention of the targets). Returns R (B, O, 3, 3), t (B, O, 3) in the camera of K_416
+    (the input camera).
     """
     s = out["conf"].shape[1]
-    cell = PPN_INPUT / s
     c_px, _ = geometry.center_from_translation(t_gt, K_416[:, None])
-    j = jnp.clip(jnp.floor(c_px[..., 0] / cell), 0, s - 1).astype(jnp.int32)
-    i = jnp.clip(jnp.floor(c_px[..., 1] / cell), 0, s - 1).astype(jnp.int32)
+    cell_ij, _ = decode.center_to_cell(c_px, s, PPN_INPUT)
+    i, j = cell_ij[..., 0], cell_ij[..., 1]
     b = jnp.arange(t_gt.shape[0])[:, None]
     quat = out["quat"][b, i, j, obj_idx].astype(jnp.float32)
     offset = out["offset"][b, i, j, obj_idx].astype(jnp.float32)
     t_z = out["t_z_m"][b, i, j, obj_idx].astype(jnp.float32)
-    center = jnp.stack([(j + offset[..., 0]) * cell, (i + offset[..., 1]) * cell], axis=-1)
+    center = (cell_ij[..., ::-1].astype(jnp.float32) + offset) * (PPN_INPUT / s)
     R = geometry.quat_to_rotmat(quat)
     t = geometry.translation_from_center(center, t_z, K_416[:, None])
     return R, t
@@ -150,9 +155,15 @@ def compute_losses(
     image_416, K_416 = prepare_ppn_input(images, K)
     out, ppn_vars = _apply_train(model.ppn, variables["ppn"], image_416, train)
     R_ppn, t_ppn = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
-    L_pose = losses.pose_loss_auto(R_ppn, t_ppn, R_gt, t_gt, points, symmetric, mask=valid, chunk=lc.sym_chunk)
+    L_pose = losses.pose_loss_auto(
+        R_ppn, t_ppn, R_gt, t_gt, points, symmetric, mask=valid, chunk_size=lc.sym_chunk
+    )
     L_conf = losses.conf_loss(
-        out["conf"].astype(jnp.float32), batch["conf"], batch["cell_mask"], lambda_obj=lambdas[0], lambda_noobj=lambdas[1]
+        out["conf"].astype(jnp.float32),
+        batch["conf"],
+        batch["cell_mask"],
+        lambda_obj=lambdas[0],
+        lambda_noobj=lambdas[1],
     )
 
     k_perturb, k_mix = jax.random.split(key)
@@ -171,7 +182,7 @@ def compute_losses(
     R0, t0, ok0 = sanitize_pose(R0, t0, cfg.pipeline.min_t_z_m)
 
     iters = t_cfg.train_iterations
-    terms = {"L_pose": L_pose, "L_conf": L_conf}
+    terms = {"pose": L_pose, "conf": L_conf}
     marn_vars = variables["marn"]
     if iters > 0:
         ref = refine(model, marn_vars, objects, images, K, R0, t0, obj_idx, iters, train=train)
@@ -181,19 +192,26 @@ def compute_losses(
         pts = points.reshape(n, *points.shape[2:])
         sym = symmetric.reshape(n)
         R_g, t_g = R_gt.reshape(n, 3, 3), t_gt.reshape(n, 3)
-        L_ref = jnp.mean(
-            jnp.stack(
-                [
-                    losses.pose_loss_auto(ref.R_iters[:, k], ref.t_iters[:, k], R_g, t_g, pts, sym, mask=mask, chunk=lc.sym_chunk)
-                    for k in range(1, iters + 1)
-                ]
+        # L_ref on every iteration's pose (deep supervision of the unrolled scan), averaged
+        per_iter = [
+            losses.ref_loss(
+                ref.R_iters[:, k],
+                ref.t_iters[:, k],
+                R_g,
+                t_g,
+                pts,
+                sym,
+                mask,
+                chunk_size=lc.sym_chunk,
             )
-        )
-        L_orth = losses.orth_loss(ref.attention, mask=jnp.broadcast_to(mask, (iters, n)))
-        terms.update(L_ref=L_ref, L_orth=L_orth)
-    else:
-        terms.update(L_ref=jnp.zeros(()), L_orth=jnp.zeros(()))
-    total, terms = losses.total_loss(terms, alpha=lc.alpha, beta=lc.beta, gamma=lc.gamma, kappa=lc.kappa)
+            for k in range(1, iters + 1)
+        ]
+        terms["ref"] = jnp.mean(jnp.stack(per_iter))
+        terms["orth"] = losses.orth_loss(ref.attention, mask=jnp.broadcast_to(mask, (iters, n)))
+    total, terms = losses.total_loss(
+        terms, alpha=lc.alpha, beta=lc.beta, gamma=lc.gamma, kappa=lc.kappa
+    )
+    terms = {f"L_{k}": v for k, v in terms.items()}
     return total, (terms, {"ppn": ppn_vars, "marn": marn_vars})
 
 
@@ -215,20 +233,28 @@ def make_train_step(model: PoseModel, optimizer: optax.GradientTransformation, s
         key = jax.random.fold_in(jax.random.PRNGKey(seed), state.step)
 
         def loss_fn(params):
-            return compute_losses(model, with_params(state.variables, params), objects, batch, key, lambdas)
+            return compute_losses(
+                model, with_params(state.variables, params), objects, batch, key, lambdas
+            )
 
-        (total, (terms, new_vars)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params_of(state.variables))
+        (total, (terms, new_vars)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            params_of(state.variables)
+        )
         if "flownet" in grads["marn"]:
-            grads["marn"]["flownet"] = jax.tree.map(lambda g: g * flow_trainable, grads["marn"]["flownet"])
-        grad_norm = optax.global_norm(grads)
+            grads["marn"]["flownet"] = jax.tree.map(
+                lambda g: g * flow_trainable, grads["marn"]["flownet"]
+            )
+        grad_norm = optax.tree.norm(grads)
         finite = jnp.isfinite(total) & jnp.isfinite(grad_norm)
         updates, opt_state = optimizer.update(grads, state.opt_state, params_of(state.variables))
         params = optax.apply_updates(params_of(state.variables), updates)
-        new_state = TrainState(variables=with_params(new_vars, params), opt_state=opt_state, step=state.step + 1)
+        new_state = TrainState(
+            variables=with_params(new_vars, params), opt_state=opt_state, step=state.step + 1
+        )
         # keep the old state on a bad step (but count it, so the next step draws new keys)
         kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), new_state, state)
         kept = kept.replace(step=state.step + 1)
-        metrics = {**terms, "L_total": total, "grad_norm": grad_norm, "finite": finite}
+        metrics = {**terms, "grad_norm": grad_norm, "finite": finite}
         return kept, metrics
 
     return train_step
@@ -278,7 +304,9 @@ class CheckpointIO:
     """orbax CheckpointManager: keep N, atomic (written to a temporary folder, then renamed)."""
 
     def __init__(self, directory: Path, keep: int):
-        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+        opts = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=False
+        )
         self.manager = ocp.CheckpointManager(directory.resolve(), options=opts)
 
     def latest_step(self) -> int | None:
@@ -287,7 +315,9 @@ class CheckpointIO:
     def save(self, step: int, state: TrainState, meta: dict[str, Any]) -> None:
         self.manager.save(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
+            ),
             force=True,
         )
         self.manager.wait_until_finished()
@@ -297,7 +327,9 @@ class CheckpointIO:
         try:
             restored = self.manager.restore(
                 step,
-                args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                ),
             )
         except Exception as e:  # orbax raises many types; name the checkpoint and the cause
             raise RuntimeError(
@@ -365,13 +397,14 @@ def build_datasets(cfg: Config):
             height=d.image_height,
             width=d.image_width,
         )
-        preset = None
+        preset = "synthetic"
     else:
         preset = d.dataset
     if not root.is_dir():
         raise SystemExit(f"data.root {root} is not a folder (dataset {d.dataset!r})")
-    train_ds = bop.BopDataset(root, split=d.train_split, preset=preset)
-    test_ds = bop.BopDataset(root, split=d.test_split, preset=preset)
+    # instances less than 10% visible get no target and are not scored (BOP convention)
+    train_ds = bop.BopDataset(root, split=d.train_split, preset=preset, min_visib_fract=0.1)
+    test_ds = bop.BopDataset(root, split=d.test_split, preset=preset, min_visib_fract=0.1)
     return train_ds, test_ds
 
 
@@ -392,7 +425,9 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
     mesh = make_mesh()
     n_dev, n_proc = len(jax.devices()), jax.process_count()
     if cfg.train.batch_size % n_dev:
-        raise SystemExit(f"train.batch_size={cfg.train.batch_size} must be a multiple of the {n_dev} devices")
+        raise SystemExit(
+            f"train.batch_size={cfg.train.batch_size} must be a multiple of the {n_dev} devices"
+        )
     loader = Loader(
         train_ds,
         batch_size=cfg.train.batch_size // n_proc,
@@ -406,7 +441,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
     steps_per_epoch = max(len(loader), 1)
     n_steps = total_steps(cfg, steps_per_epoch)
     optimizer = make_optimizer(cfg, steps_per_epoch)
-    state = create_train_state(model, optimizer, jax.random.PRNGKey(cfg.train.seed))
+    state = create_train_state(model, optimizer, init_key(cfg.train.seed))
 
     ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
     start = 0
@@ -416,7 +451,9 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
         start = int(state.step)
         print(f"resumed from step {start} ({workdir / 'checkpoints'})", flush=True)
     elif ckpt.latest_step() is not None and not resume:
-        raise SystemExit(f"{workdir} already holds checkpoints: pass --resume or use a new --workdir")
+        raise SystemExit(
+            f"{workdir} already holds checkpoints: pass --resume or use a new --workdir"
+        )
 
     objects_d = replicate(mesh, objects)
     state = replicate(mesh, state)
@@ -436,38 +473,90 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
         epoch = step // steps_per_epoch
         flow_on = np.float32(epoch >= cfg.train.freeze_flow_epochs)
         state, metrics = step_fn(
-            state, objects_d, shard_batch(mesh, device_batch(batch)), lambdas_for_epoch(cfg, epoch), flow_on
+            state,
+            objects_d,
+            shard_batch(mesh, device_batch(batch)),
+            lambdas_for_epoch(cfg, epoch),
+            flow_on,
         )
         step += 1
         window_n += cfg.train.batch_size
         if not bool(metrics["finite"]):
             msg = f"step {step}: non-finite loss or gradient (L_total={float(metrics['L_total'])})"
             if cfg.train.nan_policy == "stop":
-                raise FloatingPointError(msg + "; parameters left unchanged, stopping (train.nan_policy=stop)")
-            print(msg + "; step skipped, parameters unchanged (train.nan_policy=skip)", file=sys.stderr)
+                raise FloatingPointError(
+                    msg + "; parameters left unchanged, stopping (train.nan_policy=stop)"
+                )
+            print(
+                msg + "; step skipped, parameters unchanged (train.nan_policy=skip)",
+                file=sys.stderr,
+            )
         if step % cfg.train.log_every == 0 or step == n_steps:
             elapsed = time.perf_counter() - window_t
             scalars = {k: float(v) for k, v in metrics.items()}
             scalars["images_per_s"] = window_n / max(elapsed, 1e-9)
             scalars["epoch"] = epoch
             logger.write(step, scalars)
-            progress.set_postfix(
-                {k: f"{scalars[k]:.4f}" for k in ("L_total", "L_pose", "L_conf", "L_ref", "L_orth")}
-                | {"img/s": f"{scalars['images_per_s']:.1f}"}
-            )
+            shown = {k: f"{v:.4f}" for k, v in scalars.items() if k.startswith("L_")}
+            progress.set_postfix(shown | {"img/s": f"{scalars['images_per_s']:.1f}"})
             window_t, window_n = time.perf_counter(), 0
         progress.update(1)
         if step % cfg.train.checkpoint_every == 0 or step == n_steps:
-            ckpt.save(step, jax.device_get(state), {"loader": loader.state(), "config": to_dict(cfg)})
-        if step % cfg.train.eval_every == 0 or step == n_steps:
+            ckpt.save(
+                step, jax.device_get(state), {"loader": loader.state(), "config": to_dict(cfg)}
+            )
+        if cfg.train.eval_every > 0 and (step % cfg.train.eval_every == 0 or step == n_steps):
             last_eval = evaluate_dataset(
-                model, jax.device_get(state.variables), objects, test_ds, max_images=cfg.data.max_eval_images
+                model,
+                jax.device_get(state.variables),
+                objects,
+                test_ds,
+                max_images=cfg.data.max_eval_images,
             )
             logger.write(step, last_eval["summary"], prefix="eval")
             print(last_eval["text"], flush=True)
     progress.close()
     logger.close()
     return {"step": step, "eval": last_eval}
+
+
+def load_trained(
+    workdir: str | Path, step: int | None = None
+) -> tuple[Config, Any, ObjectSet, Any, int]:
+    """A trained run's (config, variables, objects, test dataset, step) from its workdir.
+
+    Reads `workdir/config.json` and the latest (or given) checkpoint; the objects and the
+    held-out dataset are those of the config. Errors name the folder and what is missing.
+    """
+    from jaxpose.config import from_dict
+
+    workdir = Path(workdir)
+    if not workdir.is_dir():
+        raise FileNotFoundError(f"checkpoint folder {workdir} does not exist")
+    cfg_path = workdir / "config.json"
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"{cfg_path} missing: {workdir} is not a jaxpose training run")
+    try:
+        cfg = from_dict(json.loads(cfg_path.read_text()))
+    except (json.JSONDecodeError, ConfigError) as e:
+        raise ValueError(f"{cfg_path}: not a valid jaxpose config: {e}") from e
+    ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
+    step = ckpt.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"{workdir / 'checkpoints'} holds no checkpoint")
+    train_ds, test_ds = build_datasets(cfg)
+    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    steps_per_epoch = 1
+    optimizer = make_optimizer(cfg, steps_per_epoch)
+    like = jax.eval_shape(lambda: create_train_state(model, optimizer, init_key(cfg.train.seed)))
+    state, _ = ckpt.restore(step, like)
+    return cfg, state.variables, objects, test_ds, int(step)
+
+
+def init_key(seed: int) -> jax.Array:
+    """The key of parameter initialisation ("rbg": several times faster to compile on CPU)."""
+    return jax.random.key(seed, impl="rbg")
 
 
 def make_augment(cfg: Config):
@@ -478,10 +567,20 @@ def make_augment(cfg: Config):
     return Augmenter(occlusion_paste=cfg.data.occlusion_paste)
 
 
-def _progress(cfg: Config, start: int, total: int):
-    from tqdm import tqdm
+class _NoProgress:
+    def update(self, n: int) -> None: ...
+    def set_postfix(self, values: dict) -> None: ...
+    def close(self) -> None: ...
 
-    return tqdm(total=total, initial=start, disable=not cfg.train.progress, desc="train", dynamic_ncols=True)
+
+def _progress(cfg: Config, start: int, total: int):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # e.g. a bare accelerator image: log lines still go to metrics.jsonl
+        return _NoProgress()
+    return tqdm(
+        total=total, initial=start, disable=not cfg.train.progress, desc="train", dynamic_ncols=True
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -489,7 +588,9 @@ def main(argv: list[str] | None = None) -> None:
         prog="python -m jaxpose.train",
         description="Train PPN + MARN jointly. Overrides: section.field=value, e.g. train.steps=100.",
     )
-    parser.add_argument("--config", default="configs/synthetic", help="config file (configs/<name>)")
+    parser.add_argument(
+        "--config", default="configs/synthetic", help="config file (configs/<name>)"
+    )
     parser.add_argument("--workdir", default=None, help="run folder (default runs/<config name>)")
     parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     parser.add_argument("overrides", nargs="*", help="section.field=value")

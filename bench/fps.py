@@ -1,0 +1,207 @@
+"""Frames per second of the estimator at 480 x 640 input, CPU or GPU (whatever JAX runs on).
+
+    python bench/fps.py                      # defaults for the current backend
+    python bench/fps.py --batches 1 16 64 --dtypes float32 bfloat16 --iterations 0 2 4
+
+Cases: PPN alone (iterations 0: resize, PPN, decode), the full model with 2 and 4 refinement
+iterations (render + crops + MARN per detection), with 1 and with several detections per
+image (the pipeline's shapes are static: every detection slot is refined, so the cost follows
+`max_detections`, not what PPN finds), batch 1 and larger, float32 and bfloat16 compute.
+Compile time is reported apart; steady state is the median of `--repeats` timed calls after
+`--warmup` calls (spread: 10th / 90th percentile). FLOPs per frame come from XLA's cost
+analysis of the compiled function. Weights are random (speed does not depend on them).
+Prints a table and writes JSON to bench/results/fps_<device>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxpose.config import Config, override
+from jaxpose.pipeline import ObjectSet, PoseModel, estimate_poses
+
+HEIGHT, WIDTH = 480, 640
+K_LINEMOD = np.array(
+    [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]], np.float32
+)
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return (
+            f"cpu ({platform.processor() or platform.machine()}, {jax.local_device_count()} device)"
+        )
+    return getattr(d, "device_kind", d.platform)
+
+
+def builtin_objects(num_points: int) -> ObjectSet:
+    """The built-in synthetic objects (the same meshes the synthetic dataset uses)."""
+    from jaxpose.data import synthetic
+
+    return synthetic.builtin_object_set(num_points=num_points)
+
+
+def time_case(fn, args, warmup: int, repeats: int) -> dict[str, float]:
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    flops = None
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list | tuple) else cost
+        flops = float(cost.get("flops", 0.0)) or None
+    except Exception:  # cost analysis is best effort on some backends
+        pass
+    for _ in range(warmup):
+        jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    times = np.asarray(times)
+    return {
+        "compile_s": compile_s,
+        "median_s": float(np.median(times)),
+        "p10_s": float(np.percentile(times, 10)),
+        "p90_s": float(np.percentile(times, 90)),
+        "flops": flops,
+    }
+
+
+def run(args) -> list[dict]:
+    rows = []
+    objects = builtin_objects(num_points=1000)
+    key = jax.random.PRNGKey(0)
+    for dtype in args.dtypes:
+        for detections in args.detections:
+            cfg = override(
+                Config(),
+                **{
+                    "model.dtype": dtype,
+                    "model.ppn_width": args.width,
+                    "model.marn_width": args.width,
+                    "pipeline.max_detections": detections,
+                    "pipeline.conf_threshold": 0.0,
+                },
+            )
+            model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+            variables = model.init(key)
+            for iterations in args.iterations:
+                if iterations == 0 and detections != args.detections[0]:
+                    continue  # PPN alone does not depend on the number of detections
+                for batch in args.batches:
+                    images = jax.random.uniform(key, (batch, HEIGHT, WIDTH, 3), jnp.float32)
+                    K = jnp.broadcast_to(jnp.asarray(K_LINEMOD), (batch, 3, 3))
+
+                    def fn(v, o, img, K, iterations=iterations, model=model):
+                        if iterations == 0:
+                            return ppn_only(model, v, o, img, K)
+                        return estimate_poses(model, v, o, img, K, iterations)
+
+                    try:
+                        r = time_case(
+                            fn, (variables, objects, images, K), args.warmup, args.repeats
+                        )
+                    except Exception as e:  # e.g. out of memory at a large batch: record it
+                        print(f"  failed: {dtype} D={detections} T={iterations} B={batch}: {e}")
+                        continue
+                    row = {
+                        "case": "PPN" if iterations == 0 else f"full T={iterations}",
+                        "iterations": iterations,
+                        "detections": detections if iterations else 0,
+                        "batch": batch,
+                        "dtype": dtype,
+                        **r,
+                        "ms_per_frame": 1e3 * r["median_s"] / batch,
+                        "fps": batch / r["median_s"],
+                        "gflops_per_frame": (r["flops"] / batch / 1e9) if r["flops"] else None,
+                    }
+                    rows.append(row)
+                    print(format_row(row), flush=True)
+                    if args.out:
+                        save(args, rows)
+    return rows
+
+
+def ppn_only(model, variables, objects, images, K):
+    from jaxpose import decode
+    from jaxpose.pipeline import prepare_ppn_input
+
+    image_416, K_416 = prepare_ppn_input(images, K)
+    out = model.ppn.apply(variables["ppn"], image_416, train=False)
+    p = model.cfg.pipeline
+    return decode.decode(
+        out,
+        K_416,
+        objects.box_corners(),
+        max_detections=p.max_detections,
+        conf_threshold=p.conf_threshold,
+        nms_iou=p.nms_iou,
+    )
+
+
+HEADER = f"{'case':<12} {'D':>2} {'B':>4} {'dtype':<9} {'ms/frame':>9} {'fps':>9} {'p10-p90 ms/frame':>18} {'compile s':>9} {'GFLOP/f':>8}"
+
+
+def format_row(r: dict) -> str:
+    spread = f"{1e3 * r['p10_s'] / r['batch']:.2f}-{1e3 * r['p90_s'] / r['batch']:.2f}"
+    gf = f"{r['gflops_per_frame']:.1f}" if r["gflops_per_frame"] else "-"
+    return (
+        f"{r['case']:<12} {r['detections']:>2} {r['batch']:>4} {r['dtype']:<9} {r['ms_per_frame']:>9.2f}"
+        f" {r['fps']:>9.1f} {spread:>18} {r['compile_s']:>9.1f} {gf:>8}"
+    )
+
+
+def save(args, rows):
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "device": device_name(),
+        "backend": jax.default_backend(),
+        "jax": jax.__version__,
+        "input_hw": [HEIGHT, WIDTH],
+        "width": args.width,
+        "warmup": args.warmup,
+        "repeats": args.repeats,
+        "renderer": "included (warp rasteriser + JAX shading)",
+    }
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+
+
+def main(argv=None):
+    gpu = jax.default_backend() == "gpu"
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64] if gpu else [1, 16])
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
+    parser.add_argument("--iterations", type=int, nargs="+", default=[0, 2, 4])
+    parser.add_argument("--detections", type=int, nargs="+", default=[1, 4])
+    parser.add_argument("--width", type=float, default=1.0, help="channel multiplier (1.0 = paper)")
+    parser.add_argument("--warmup", type=int, default=5 if gpu else 1)
+    parser.add_argument("--repeats", type=int, default=30 if gpu else 3)
+    parser.add_argument(
+        "--out", default=None, help="JSON path (default bench/results/fps_<backend>.json)"
+    )
+    args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = f"bench/results/fps_{jax.default_backend()}.json"
+    print(f"device: {device_name()}, jax {jax.__version__}, input {HEIGHT}x{WIDTH}")
+    print(HEADER)
+    rows = run(args)
+    save(args, rows)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

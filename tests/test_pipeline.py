@@ -1,0 +1,116 @@
+"""The assembled estimator: refinement scan, make_estimator under jit / vmap / grad, gradients
+through the render into PPN (finite differences), finite outputs on bad input under jit."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxpose import geometry
+from jaxpose.config import load_config, override
+from jaxpose.data.bop import BopDataset
+from jaxpose.pipeline import ObjectSet, PoseModel, make_estimator, refine
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_dataset_root):
+    cfg = override(
+        load_config("configs/tiny"),
+        **{"pipeline.conf_threshold": 0.0, "loss.num_points": 200, "pipeline.max_detections": 2},
+    )
+    ds = BopDataset(tiny_dataset_root, split="train")
+    objects = ObjectSet.from_dataset(ds, num_points=cfg.loss.num_points)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    variables = model.init(jax.random.key(0, impl="rbg"))
+    # MARN's heads start at the exact identity update; randomise them so refinement moves
+    variables["marn"]["params"]["pose_block"] = jax.tree.map(
+        lambda x: x + 0.05 * jax.random.normal(jax.random.PRNGKey(1), x.shape, x.dtype),
+        variables["marn"]["params"]["pose_block"],
+    )
+    images = np.stack([ds[i].rgb for i in range(2)])
+    return cfg, ds, objects, model, variables, images
+
+
+def _tree_close(a, b, atol):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), atol=atol)
+
+
+def test_estimator_jit_eager_vmap_agree(setup):
+    cfg, ds, objects, model, variables, images = setup
+    estimate = make_estimator(variables, objects, ds[0].K, cfg)
+    poses = estimate(images)
+    b, d = images.shape[0], cfg.pipeline.max_detections
+    assert poses.R.shape == (b, d, 3, 3) and poses.t.shape == (b, d, 3)
+    assert poses.R_iters.shape == (b, d, cfg.pipeline.iterations + 1, 3, 3)
+    assert poses.valid.dtype == jnp.bool_
+    for leaf in jax.tree.leaves(poses):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+    # refinement moved the poses away from the PPN ones
+    assert float(jnp.abs(poses.t_iters[..., -1, :] - poses.t_iters[..., 0, :]).max()) > 0
+
+    with jax.disable_jit():
+        eager = estimate(images)
+    _tree_close(poses, eager, atol=2e-3)
+
+    # under the caller's own jit and vmap (over a leading axis of single-image batches)
+    jitted = jax.jit(estimate)(images)
+    _tree_close(poses, jitted, atol=1e-4)
+    vmapped = jax.vmap(estimate)(images[:, None])
+    _tree_close(poses, jax.tree.map(lambda x: x[:, 0], vmapped), atol=2e-3)
+
+
+def test_estimator_rejects_bad_images(setup):
+    cfg, ds, objects, model, variables, images = setup
+    estimate = make_estimator(variables, objects, {"K": ds[0].K, "height": 96, "width": 128}, cfg)
+    with pytest.raises(ValueError, match="images"):
+        estimate(images[..., 0])  # grayscale
+    with pytest.raises(ValueError, match="images"):
+        estimate(images[:, :50])
+    with pytest.raises(ValueError, match="camera"):
+        make_estimator(variables, objects, np.eye(4), cfg)
+
+
+def test_estimator_finite_on_nan_image(setup):
+    cfg, ds, objects, model, variables, images = setup
+    estimate = make_estimator(variables, objects, ds[0].K, cfg)
+    bad = images.astype(np.float32) / 255.0
+    bad[0, :10] = np.nan
+    bad[1] = np.inf
+    poses = estimate(bad)
+    for leaf in jax.tree.leaves(poses):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+
+
+def _refine_loss(model, objects, images, K, obj_idx, R_gt, t_gt, marn_vars, R0, t0):
+    ref = refine(model, marn_vars, objects, images, K, R0, t0, obj_idx, iterations=1)
+    R = ref.R_iters[:, -1]
+    t = ref.t_iters[:, -1]
+    pts = objects.meshes.points[obj_idx.reshape(-1)]
+    err = geometry.transform_points(R, t, pts) - geometry.transform_points(R_gt, t_gt, pts)
+    return jnp.mean(jnp.sqrt(jnp.sum(err**2, -1) + 1e-12))
+
+
+def test_refinement_gradient_matches_finite_differences(setup):
+    """d L_ref / d (initial translation) through render, crop and MARN vs central differences."""
+    cfg, ds, objects, model, variables, images = setup
+    sample = ds[0]
+    images_f = jnp.asarray(images[:1], jnp.float32) / 255.0
+    K = jnp.asarray(sample.K)[None]
+    obj_idx = jnp.asarray([[ds.obj_index(int(sample.instances.obj_id[0]))]], jnp.int32)
+    R_gt = jnp.asarray(sample.instances.R[:1])
+    t_gt = jnp.asarray(sample.instances.t[:1])
+    R0 = R_gt[None] @ geometry.axis_angle_to_rotmat(jnp.array([0.1, -0.05, 0.08]))
+    t0 = (t_gt + jnp.array([[0.01, -0.008, 0.03]]))[None]
+    loss = functools.partial(
+        _refine_loss, model, objects, images_f, K, obj_idx, R_gt, t_gt, variables["marn"], R0
+    )
+    g = jax.grad(loss)(t0)
+    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.abs(g).max()) > 0
+    h = 3e-4  # the raster is piecewise: larger steps cross pixel boundaries
+    for axis in range(3):
+        e = jnp.zeros_like(t0).at[..., axis].set(h)
+        fd = (loss(t0 + e) - loss(t0 - e)) / (2 * h)
+        np.testing.assert_allclose(float(g[..., axis].squeeze()), float(fd), rtol=0.1, atol=2e-3)

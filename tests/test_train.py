@@ -1,0 +1,254 @@
+"""Training: one step changes parameters, bad steps are skipped, data-parallel sharding gives
+the loss of one device, and a run killed with SIGKILL resumes to the same parameters as an
+uninterrupted one (bit for bit on CPU)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY_DATA, TINY_HW
+
+from jaxpose.config import load_config
+from jaxpose.data.bop import BopDataset
+from jaxpose.data.loader import Loader
+from jaxpose.pipeline import ObjectSet, PoseModel
+from jaxpose.train import (
+    create_train_state,
+    device_batch,
+    init_key,
+    lambdas_for_epoch,
+    make_optimizer,
+    make_train_step,
+    params_of,
+)
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def tiny_overrides(root, steps):
+    return [
+        f"data.root={root}",
+        f"data.image_height={TINY_HW[0]}",
+        f"data.image_width={TINY_HW[1]}",
+        f"data.synthetic_scenes={TINY_DATA['num_scenes']}",
+        f"data.synthetic_images_per_scene={TINY_DATA['images_per_scene']}",
+        f"data.synthetic_test_scenes={TINY_DATA['num_test_scenes']}",
+        f"data.synthetic_max_objects={TINY_DATA['max_objects']}",
+        f"data.synthetic_seed={TINY_DATA['seed']}",
+        "data.augment=false",
+        "data.num_workers=0",
+        "loss.num_points=200",
+        f"train.steps={steps}",
+        "train.checkpoint_every=1",
+        "train.log_every=1",
+        "train.eval_every=0",
+        "train.progress=false",
+    ]
+
+
+@pytest.fixture(scope="module")
+def step_setup(tiny_dataset_root):
+    cfg = load_config("configs/tiny", tiny_overrides(tiny_dataset_root, 1))
+    ds = BopDataset(tiny_dataset_root, split="train")
+    objects = ObjectSet.from_dataset(ds, cfg.loss.num_points)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    loader = Loader(
+        ds, batch_size=2, num_classes=objects.num_classes, max_objects=2, seed=0, num_workers=0
+    )
+    batch = device_batch(next(iter(loader)))
+    optimizer = make_optimizer(cfg, steps_per_epoch=len(loader))
+    state = create_train_state(model, optimizer, init_key(0))
+    step = jax.jit(make_train_step(model, optimizer, seed=0))
+    return cfg, objects, batch, state, step
+
+
+def test_one_step_changes_parameters_and_reports_terms(step_setup):
+    cfg, objects, batch, state, step = step_setup
+    new, metrics = step(state, objects, batch, lambdas_for_epoch(cfg, 0), np.float32(1.0))
+    for k in ("L_pose", "L_conf", "L_ref", "L_orth", "L_total"):
+        assert np.isfinite(float(metrics[k])), k
+    assert bool(metrics["finite"]) and float(metrics["L_total"]) > 0
+    changed = jax.tree.map(
+        lambda a, b: bool(jnp.any(a != b)), params_of(state.variables), params_of(new.variables)
+    )
+    # every sub-network receives an update, FlowNetS included (it is trainable here)
+    for net in ("ppn", "marn"):
+        assert any(jax.tree.leaves(changed[net])), net
+    for sub in ("embedding", "flownet", "attention", "pose_block"):
+        assert any(jax.tree.leaves(changed["marn"][sub])), sub
+    assert int(new.step) == 1
+
+
+def test_frozen_flownet_and_nan_step_leave_parameters(step_setup):
+    cfg, objects, batch, state, step = step_setup
+    new, _ = step(state, objects, batch, lambdas_for_epoch(cfg, 0), np.float32(0.0))
+    same = jax.tree.map(
+        lambda a, b: bool(jnp.all(a == b)),
+        state.variables["marn"]["params"]["flownet"],
+        new.variables["marn"]["params"]["flownet"],
+    )
+    assert all(jax.tree.leaves(same)), "FlowNetS must not move while frozen"
+
+    bad = dict(batch, t=np.full_like(batch["t"], np.nan))
+    new, metrics = step(state, objects, bad, lambdas_for_epoch(cfg, 0), np.float32(1.0))
+    assert not bool(metrics["finite"])
+    same = jax.tree.map(
+        lambda a, b: bool(jnp.all(a == b)), params_of(state.variables), params_of(new.variables)
+    )
+    assert all(jax.tree.leaves(same)), "a non-finite step must not change parameters"
+
+
+SHARDING_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax, numpy as np
+    from jax.sharding import Mesh
+    sys.path.insert(0, {tests!r})
+    from test_train import sharded_losses
+    print("RESULT " + json.dumps(sharded_losses({root!r})))
+    """
+)
+
+
+def sharded_losses(root):
+    """Loss and gradient norm of one step on a mesh of 1 device and of all devices."""
+    from jaxpose.train import replicate, shard_batch
+
+    cfg = load_config("configs/tiny", tiny_overrides(root, 1))
+    ds = BopDataset(root, split="train")
+    objects = ObjectSet.from_dataset(ds, cfg.loss.num_points)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    loader = Loader(
+        ds, batch_size=4, num_classes=objects.num_classes, max_objects=2, seed=0, num_workers=0
+    )
+    batch = device_batch(next(iter(loader)))
+    optimizer = make_optimizer(cfg, steps_per_epoch=1)
+    state0 = create_train_state(model, optimizer, init_key(0))
+    step = jax.jit(make_train_step(model, optimizer, seed=0))
+    out = {}
+    for n in (1, len(jax.devices())):
+        mesh = jax.sharding.Mesh(np.array(jax.devices()[:n]), ("data",))
+        _, m = step(
+            replicate(mesh, state0),
+            replicate(mesh, objects),
+            shard_batch(mesh, batch),
+            lambdas_for_epoch(cfg, 0),
+            np.float32(1.0),
+        )
+        out[n] = {k: float(m[k]) for k in ("L_total", "L_pose", "L_ref", "grad_norm")}
+    return out
+
+
+def _env(**extra):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env["JAX_PLATFORMS"] = "cpu"
+    env.update(extra)
+    return env
+
+
+def test_sharded_step_matches_one_device(tiny_dataset_root):
+    script = SHARDING_SCRIPT.format(tests=str(REPO / "tests"), root=str(tiny_dataset_root))
+    proc = subprocess.run(
+        [sys.executable, "-c", script],
+        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    res = json.loads(line[len("RESULT ") :])
+    assert set(res) == {"1", "4"}
+    for k in res["1"]:
+        np.testing.assert_allclose(res["4"][k], res["1"][k], rtol=2e-4, err_msg=k)
+
+
+def _train_cmd(root, workdir, steps, resume=False):
+    cmd = [
+        sys.executable,
+        "-m",
+        "jaxpose.train",
+        "--config",
+        "configs/tiny",
+        "--workdir",
+        str(workdir),
+    ]
+    if resume:
+        cmd.append("--resume")
+    return cmd + tiny_overrides(root, steps)
+
+
+def _final_params(workdir):
+    from jaxpose.train import load_trained
+
+    _, variables, _, _, step = load_trained(workdir)
+    return step, variables
+
+
+def test_killed_run_resumes_bit_for_bit(tiny_dataset_root, tmp_path):
+    steps = 4
+    env = _env()
+    full = subprocess.run(
+        _train_cmd(tiny_dataset_root, tmp_path / "full", steps),
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert full.returncode == 0, full.stderr[-3000:]
+
+    # kill -9 as soon as the step-2 checkpoint is complete (orbax renames it into place)
+    run = tmp_path / "killed"
+    proc = subprocess.Popen(
+        _train_cmd(tiny_dataset_root, run, steps),
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    deadline = time.time() + 900
+    while time.time() < deadline and proc.poll() is None:
+        if (run / "checkpoints" / "2").is_dir():
+            break
+        time.sleep(0.05)
+    killed = proc.poll() is None
+    if killed:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert killed, "the run ended before it could be killed"
+    resumed = subprocess.run(
+        _train_cmd(tiny_dataset_root, run, steps, resume=True),
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resumed from step" in resumed.stdout
+
+    step_a, params_a = _final_params(tmp_path / "full")
+    step_b, params_b = _final_params(run)
+    assert step_a == step_b == steps
+    for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_existing_checkpoints_need_resume(tiny_dataset_root, tmp_path):
+    from jaxpose.train import check_workdir
+
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    with pytest.raises(SystemExit, match="not writable"):
+        check_workdir(blocked / "run")
