@@ -31,6 +31,7 @@ class ModelConfig:
     variant: int = 4  # MARN ablation variant 1-4 (paper, Sec. ablation); 4 = production
     dtype: str = "float32"  # compute dtype of all conv nets: float32 | bfloat16
     depth_prior_m: float = 0.8  # PPN depth head: t_z = depth_prior_m * exp(raw)
+    reorg: str = "space_to_depth"  # passthrough layer: space_to_depth | darknet (C-trained YOLOv2)
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,7 @@ class TrainConfig:
     batch_size: int = 8
     epochs: int = 30
     steps: int = 0  # if > 0, stop after this many steps (overrides epochs)
+    time_limit_s: float = 0.0  # if > 0, stop (checkpoint, evaluate) once training ran this long
     learning_rate: float = 1e-4
     warmup_steps: int = 200
     schedule: str = "cosine"  # cosine | constant
@@ -114,6 +116,7 @@ class TrainConfig:
     checkpoint_every: int = 200
     keep_checkpoints: int = 3
     distributed: bool = False  # call jax.distributed.initialize() (multi-host)
+    init_from: str = ""  # comma-separated `python -m jaxpose.convert` outputs (pretrained nets)
     progress: bool = True
 
 
@@ -130,6 +133,7 @@ class Config:
 _CHOICES = {
     "model.dtype": ("float32", "bfloat16"),
     "model.variant": (1, 2, 3, 4),
+    "model.reorg": ("space_to_depth", "darknet"),
     "data.dataset": ("synthetic", "lm", "lmo", "ycbv"),
     "train.schedule": ("cosine", "constant"),
     "train.nan_policy": ("skip", "stop"),

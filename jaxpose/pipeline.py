@@ -105,6 +105,7 @@ class PoseModel:
             width=m.ppn_width,
             dtype=self.compute_dtype,
             depth_prior_m=m.depth_prior_m,
+            reorg=m.reorg,
         )
 
     @property

@@ -443,6 +443,8 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
     optimizer = make_optimizer(cfg, steps_per_epoch)
     state = create_train_state(model, optimizer, init_key(cfg.train.seed))
 
+    if cfg.train.init_from:
+        state = state.replace(variables=graft_pretrained(state.variables, cfg.train.init_from))
     ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
     start = 0
     if resume and ckpt.latest_step() is not None:
@@ -462,9 +464,51 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
     progress = _progress(cfg, start, n_steps)
     last_eval: dict[str, Any] = {}
     window_t, window_n = time.perf_counter(), 0
-    it = iter(loader)
     step = start
+    started = time.perf_counter()
+    pending = None  # the previous step's metrics, read after the next step is dispatched
+
+    def finish(step: int, metrics: dict[str, jax.Array]) -> None:
+        """Host side of a step: NaN policy, logging (reading metrics waits for the step)."""
+        nonlocal window_t, window_n
+        if not bool(metrics["finite"]):
+            msg = f"step {step}: non-finite loss or gradient (L_total={float(metrics['L_total'])})"
+            if cfg.train.nan_policy == "stop":
+                raise FloatingPointError(
+                    msg + "; parameters left unchanged (train.nan_policy=stop)"
+                )
+            print(
+                msg + "; step skipped, parameters unchanged (train.nan_policy=skip)",
+                file=sys.stderr,
+            )
+        if step % cfg.train.log_every == 0 or step == n_steps:
+            elapsed = time.perf_counter() - window_t
+            scalars = {k: float(v) for k, v in metrics.items()}
+            scalars["images_per_s"] = window_n / max(elapsed, 1e-9)
+            scalars["epoch"] = (step - 1) // steps_per_epoch
+            logger.write(step, scalars)
+            shown = {k: f"{v:.4f}" for k, v in scalars.items() if k.startswith("L_")}
+            progress.set_postfix(shown | {"img/s": f"{scalars['images_per_s']:.1f}"})
+            window_t, window_n = time.perf_counter(), 0
+
+    def checkpoint_and_evaluate(step: int, force: bool) -> None:
+        nonlocal last_eval
+        if force or step % cfg.train.checkpoint_every == 0:
+            meta = {"loader": loader.state(), "config": to_dict(cfg)}
+            ckpt.save(step, jax.device_get(state), meta)
+        if cfg.train.eval_every > 0 and (force or step % cfg.train.eval_every == 0):
+            variables = jax.device_get(state.variables)
+            last_eval = evaluate_dataset(
+                model, variables, objects, test_ds, max_images=cfg.data.max_eval_images
+            )
+            logger.write(step, last_eval["summary"], prefix="eval")
+            print(last_eval["text"], flush=True)
+
+    it = iter(loader)
     while step < n_steps:
+        if cfg.train.time_limit_s > 0 and time.perf_counter() - started > cfg.train.time_limit_s:
+            print(f"time limit {cfg.train.time_limit_s:.0f} s reached at step {step}", flush=True)
+            break
         try:
             batch = next(it)
         except StopIteration:
@@ -481,43 +525,35 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
         )
         step += 1
         window_n += cfg.train.batch_size
-        if not bool(metrics["finite"]):
-            msg = f"step {step}: non-finite loss or gradient (L_total={float(metrics['L_total'])})"
-            if cfg.train.nan_policy == "stop":
-                raise FloatingPointError(
-                    msg + "; parameters left unchanged, stopping (train.nan_policy=stop)"
-                )
-            print(
-                msg + "; step skipped, parameters unchanged (train.nan_policy=skip)",
-                file=sys.stderr,
-            )
-        if step % cfg.train.log_every == 0 or step == n_steps:
-            elapsed = time.perf_counter() - window_t
-            scalars = {k: float(v) for k, v in metrics.items()}
-            scalars["images_per_s"] = window_n / max(elapsed, 1e-9)
-            scalars["epoch"] = epoch
-            logger.write(step, scalars)
-            shown = {k: f"{v:.4f}" for k, v in scalars.items() if k.startswith("L_")}
-            progress.set_postfix(shown | {"img/s": f"{scalars['images_per_s']:.1f}"})
-            window_t, window_n = time.perf_counter(), 0
+        if pending is not None:
+            finish(*pending)
+        pending = (step, metrics)
         progress.update(1)
-        if step % cfg.train.checkpoint_every == 0 or step == n_steps:
-            ckpt.save(
-                step, jax.device_get(state), {"loader": loader.state(), "config": to_dict(cfg)}
-            )
-        if cfg.train.eval_every > 0 and (step % cfg.train.eval_every == 0 or step == n_steps):
-            last_eval = evaluate_dataset(
-                model,
-                jax.device_get(state.variables),
-                objects,
-                test_ds,
-                max_images=cfg.data.max_eval_images,
-            )
-            logger.write(step, last_eval["summary"], prefix="eval")
-            print(last_eval["text"], flush=True)
+        if step < n_steps:
+            checkpoint_and_evaluate(step, force=False)
+    if pending is not None:
+        finish(*pending)
+    if step > start:
+        checkpoint_and_evaluate(step, force=True)
     progress.close()
     logger.close()
     return {"step": step, "eval": last_eval}
+
+
+def graft_pretrained(variables: Any, paths: str) -> Any:
+    """Replace sub-networks by imported pretrained weights (`python -m jaxpose.convert` outputs).
+
+    paths: comma-separated folders; each one's convert_info.json names its target, e.g.
+    ("marn", "embedding"). Shapes must match the config's nets (the error lists the keys).
+    """
+    from jaxpose import convert
+
+    for path in [p.strip() for p in paths.split(",") if p.strip()]:
+        converted, info = convert.load_variables(path)
+        target = tuple(info["target"])
+        variables = convert.graft(variables, converted, target)
+        print(f"initialised {'/'.join(target)} from {path}", flush=True)
+    return variables
 
 
 def load_trained(
