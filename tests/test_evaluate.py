@@ -69,8 +69,8 @@ def _random_like(abstract, key):
 
 @functools.cache
 def make_tiny_run(dataset_root: str) -> Path:
-    """A run folder as jaxpose.train leaves it (config.json, orbax checkpoint at step 2,
-    metrics.jsonl), with random weights: writing the checkpoint directly costs seconds where
+    """A run folder as jaxpose.train leaves it (config.json, orbax checkpoint at step 2), with
+    random weights: writing the checkpoint directly costs seconds where
     compiling a training step costs a minute on the 2-core CI machine. Shared by the tests of
     evaluate, predict and plots (memoised per process). tests/test_evaluate.py::
     test_real_training_run (slow) covers a run made by train_and_evaluate."""
@@ -96,12 +96,6 @@ def make_tiny_run(dataset_root: str) -> Path:
     state = _random_like(abstract, 0)
     state = state.replace(step=np.asarray(2, np.int32))
     CheckpointIO(workdir / "checkpoints", 3).save(2, state, {"loader": {}, "config": to_dict(cfg)})
-    rows = [
-        {"step": 1, "split": "train", "L_total": 2.0, "L_pose": 1.5, "grad_norm": 3.0},
-        {"step": 2, "split": "train", "L_total": 1.0, "L_pose": 0.7, "grad_norm": 2.0},
-        {"step": 2, "split": "eval", "PPN/ADD(-S)": 10.0, "iter2/ADD(-S)": 20.0, "fps": 1.0},
-    ]
-    (workdir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     return workdir
 
 
