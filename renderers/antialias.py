@@ -125,7 +125,8 @@ def _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
 
 
 def antialias_reference(
-    image: jax.Array,
+    color: jax.Array,
+    coverage: jax.Array,
     tri_id: jax.Array,
     zbuf: jax.Array,
     verts_scr: jax.Array,
@@ -134,7 +135,8 @@ def antialias_reference(
     opposite: jax.Array,
     obj_idx: jax.Array,
 ) -> jax.Array:
-    """Pure-JAX ``antialias``; same arguments and result."""
+    """Pure-JAX ``antialias``; same arguments and results."""
+    image = jnp.concatenate([color, coverage[..., None]], -1)
     num_b, height, width, _ = image.shape
     faces_b, nbr_b, opp_b = faces[obj_idx], neighbors[obj_idx], opposite[obj_idx]
     zbuf = jax.lax.stop_gradient(zbuf)
@@ -171,32 +173,40 @@ def antialias_reference(
     out = image
     for d in range(4):
         out = out + w[..., d : d + 1] * (colors[d] - image)
-    return out
+    return out[..., :-1], out[..., -1]
 
 
 @jax.custom_vjp
-def _blend_warp(image, verts_scr, pair_t, pair_edge):
-    return interop.antialias_fwd_ffi(image, pair_t, pair_edge)
+def _blend_warp(color, cov, verts_scr, pair_t, pair_edge):
+    return interop.antialias_fwd_ffi(color, cov, pair_t, pair_edge)
 
 
-def _blend_fwd(image, verts_scr, pair_t, pair_edge):
-    out = interop.antialias_fwd_ffi(image, pair_t, pair_edge)
-    return out, (image, verts_scr, pair_t, pair_edge)
+def _blend_fwd(color, cov, verts_scr, pair_t, pair_edge):
+    out = interop.antialias_fwd_ffi(color, cov, pair_t, pair_edge)
+    return out, (color, cov, verts_scr, pair_t, pair_edge)
 
 
-def _blend_bwd(res, g_out):
-    image, verts_scr, pair_t, pair_edge = res
-    g_verts, g_image = interop.antialias_bwd_ffi(
-        image, pair_t, pair_edge, verts_scr, g_out.astype(jnp.float32)
+def _blend_bwd(res, g):
+    color, cov, verts_scr, pair_t, pair_edge = res
+    g_color, g_cov = g
+    g_verts, g_color, g_cov = interop.antialias_bwd_ffi(
+        color,
+        cov,
+        pair_t,
+        pair_edge,
+        verts_scr,
+        g_color.astype(jnp.float32),
+        g_cov.astype(jnp.float32),
     )
-    return g_image, g_verts, None, None
+    return g_color, g_cov, g_verts, None, None
 
 
 _blend_warp.defvjp(_blend_fwd, _blend_bwd)
 
 
 def antialias(
-    image: jax.Array,
+    color: jax.Array,
+    coverage: jax.Array,
     tri_id: jax.Array,
     zbuf: jax.Array,
     verts_scr: jax.Array,
@@ -204,17 +214,18 @@ def antialias(
     neighbors: jax.Array,
     opposite: jax.Array,
     obj_idx: jax.Array,
-) -> jax.Array:
-    """Blend colours across silhouette edges (see module docstring).
+) -> tuple[jax.Array, jax.Array]:
+    """Blend colours and coverage across silhouette edges (see module docstring).
 
     Args:
-      image: (B, H, W, C) float32 colours before blending (background filled in), differentiable.
+      color: (B, H, W, C) float32 before blending (background filled in), differentiable.
+      coverage: (B, H, W) float32, usually ``tri_id >= 0``, differentiable.
       tri_id, zbuf: (B, H, W) from ``raster.rasterize`` (no gradient).
       verts_scr: (B, V, 3) float32 screen vertices, differentiable in (x, y).
       faces, neighbors, opposite: (O, F, 3) int32 (``MeshBatch.faces`` / ``face_neighbors`` /
         ``face_opposite``); obj_idx (B,) int32.
     Returns:
-      (B, H, W, C) float32 antialiased image.
+      color (B, H, W, C), coverage (B, H, W): antialiased (the soft mask from the coverage).
     """
     pair_t, pair_edge = interop.silhouette_pairs_ffi(
         tri_id,
@@ -225,4 +236,6 @@ def antialias(
         opposite,
         obj_idx,
     )
-    return _blend_warp(image.astype(jnp.float32), verts_scr, pair_t, pair_edge)
+    return _blend_warp(
+        color.astype(jnp.float32), coverage.astype(jnp.float32), verts_scr, pair_t, pair_edge
+    )

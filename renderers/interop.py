@@ -55,47 +55,27 @@ def rasterize_ffi(
     verts: jax.Array,
     faces: jax.Array,
     obj_idx: jax.Array,
+    cull: jax.Array,
     num_objects: int,
     height: int,
     width: int,
 ) -> tuple[jax.Array, jax.Array]:
-    """verts (B, V, 3) float32, faces (O, F, 3) int32, obj_idx (B,) int32 ->
+    """verts (B, V, 3) float32, faces (O, F, 3) int32, obj_idx (B,) int32, cull (B,) float32 ->
     (tri_id (B, H, W) int32 with -1 empty, zbuf (B, H, W) float32 with 3e38 empty)."""
 
-    def run(verts, faces, obj_idx, cpu):
+    def run(verts, faces, obj_idx, cull, cpu):
         num_b, num_f = verts.shape[0], faces.shape[1]
         zbuf = jnp.full((num_b, height, width), _FAR, jnp.float32)
         tri = jnp.full((num_b, height, width), -1, jnp.int32)
         call = _ffi("rasterize", 2, ("zbuf", "tri_id"))
+        common = (verts, faces, obj_idx, cull, num_b, num_objects)
         if cpu:
-            return call(
-                verts,
-                faces,
-                obj_idx,
-                num_b,
-                num_objects,
-                num_f,
-                kernels.MODE_SERIAL,
-                zbuf,
-                tri,
-                launch_dims=(num_b, 1),
-            )
+            return call(*common, num_f, kernels.MODE_SERIAL, zbuf, tri, launch_dims=(num_b, 1))
         for mode in (kernels.MODE_DEPTH, kernels.MODE_ID):
-            zbuf, tri = call(
-                verts,
-                faces,
-                obj_idx,
-                num_b,
-                num_objects,
-                1,
-                mode,
-                zbuf,
-                tri,
-                launch_dims=(num_b, num_f),
-            )
+            zbuf, tri = call(*common, 1, mode, zbuf, tri, launch_dims=(num_b, num_f))
         return zbuf, tri
 
-    zbuf, tri = _by_platform(run, verts, faces, obj_idx)
+    zbuf, tri = _by_platform(run, verts, faces, obj_idx, cull)
     return tri, zbuf
 
 
@@ -105,17 +85,10 @@ def interpolate_fwd_ffi(tri_id, verts, faces, obj_idx, attrs):
     def run(tri_id, verts, faces, obj_idx, attrs, cpu):
         chunk, launch = _pixel_launch(tri_id.shape, cpu)
         return _ffi("interpolate_fwd", 2)(
-            tri_id,
-            verts,
-            faces,
-            obj_idx,
-            attrs,
-            tri_id.shape[0],
-            attrs.shape[0],
-            chunk,
+            tri_id, verts, faces, obj_idx, attrs, tri_id.shape[0], attrs.shape[0], chunk,
             launch_dims=launch,
             output_dims={"out": (*tri_id.shape, attrs.shape[2]), "depth": tri_id.shape},
-        )
+        )  # fmt: skip
 
     out, depth = _by_platform(run, tri_id, verts, faces, obj_idx, attrs)
     return out, depth
@@ -128,23 +101,52 @@ def interpolate_bwd_ffi(tri_id, verts, faces, obj_idx, attrs, g_out, g_depth):
         chunk, launch = _pixel_launch(tri_id.shape, cpu)
         g_verts = jnp.zeros(verts.shape, jnp.float32)
         (g_verts,) = _ffi("interpolate_bwd", 1, ("g_verts",))(
-            tri_id,
-            verts,
-            faces,
-            obj_idx,
-            attrs,
-            g_out,
-            g_depth,
-            tri_id.shape[0],
-            attrs.shape[0],
-            chunk,
-            g_verts,
+            tri_id, verts, faces, obj_idx, attrs, g_out, g_depth, tri_id.shape[0],
+            attrs.shape[0], chunk, g_verts,
             launch_dims=launch,
-        )
+        )  # fmt: skip
         return g_verts
 
     (g_verts,) = _by_platform(run, tri_id, verts, faces, obj_idx, attrs, g_out, g_depth)
     return g_verts
+
+
+def shade_fwd_ffi(tri_id, verts, faces, obj_idx, mesh_args, light, shading, background):
+    """-> (rgb (B, H, W, 3), depth (B, H, W)); mesh_args = (colors, normals, uvs, textures,
+    tex_hw, has_tex); see kernels.shade_fwd for the layouts."""
+    bg_per_crop = int(background.shape[0] > 1)
+
+    def run(tri_id, verts, faces, obj_idx, mesh_args, light, shading, background, cpu):
+        chunk, launch = _pixel_launch(tri_id.shape, cpu)
+        return _ffi("shade_fwd", 2)(
+            tri_id, verts, faces, obj_idx, *mesh_args, light, shading, background,
+            tri_id.shape[0], mesh_args[0].shape[0], bg_per_crop, chunk,
+            launch_dims=launch,
+            output_dims={"out": (*tri_id.shape, 3), "depth": tri_id.shape},
+        )  # fmt: skip
+
+    args = (tri_id, verts, faces, obj_idx, mesh_args, light, shading, background)
+    rgb, depth = _by_platform(run, *args)
+    return rgb, depth
+
+
+def shade_bwd_ffi(tri_id, verts, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth):
+    """-> (g_verts (B, V, 3), g_light (B, 3))."""
+
+    def run(tri_id, verts, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth, cpu):
+        chunk, launch = _pixel_launch(tri_id.shape, cpu)
+        g_verts = jnp.zeros(verts.shape, jnp.float32)
+        g_verts, g_light = _ffi("shade_bwd", 2, ("g_verts",))(
+            tri_id, verts, faces, obj_idx, *mesh_args, light, shading, g_rgb, g_depth,
+            tri_id.shape[0], mesh_args[0].shape[0], chunk, g_verts,
+            launch_dims=launch,
+            output_dims={"g_light": launch},
+        )  # fmt: skip
+        return g_verts, jnp.sum(g_light, axis=(1, 2))
+
+    args = (tri_id, verts, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth)
+    g_verts, g_light = _by_platform(run, *args)
+    return g_verts, g_light
 
 
 def silhouette_pairs_ffi(tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx):
@@ -153,142 +155,44 @@ def silhouette_pairs_ffi(tri_id, zbuf, verts, faces, neighbors, opposite, obj_id
     def run(tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx, cpu):
         chunk, launch = _pixel_launch(tri_id.shape, cpu)
         return _ffi("silhouette_pairs", 2)(
-            tri_id,
-            zbuf,
-            verts,
-            faces,
-            neighbors,
-            opposite,
-            obj_idx,
-            tri_id.shape[0],
-            faces.shape[0],
-            chunk,
+            tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx, tri_id.shape[0],
+            faces.shape[0], chunk,
             launch_dims=launch,
             output_dims={"pair_t": (*tri_id.shape, 2), "pair_edge": (*tri_id.shape, 2)},
-        )
+        )  # fmt: skip
 
     pair_t, pair_edge = _by_platform(run, tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx)
     return pair_t, pair_edge
 
 
-def antialias_fwd_ffi(image, pair_t, pair_edge):
-    """-> out (B, H, W, C)."""
+def antialias_fwd_ffi(color, cov, pair_t, pair_edge):
+    """-> (color (B, H, W, C), cov (B, H, W)) blended."""
 
-    def run(image, pair_t, pair_edge, cpu):
-        chunk, launch = _pixel_launch(image.shape[:3], cpu)
-        return _ffi("antialias_fwd", 1)(
-            image, pair_t, pair_edge, chunk, launch_dims=launch, output_dims={"out": image.shape}
-        )
+    def run(color, cov, pair_t, pair_edge, cpu):
+        chunk, launch = _pixel_launch(cov.shape, cpu)
+        return _ffi("antialias_fwd", 2)(
+            color, cov, pair_t, pair_edge, chunk,
+            launch_dims=launch,
+            output_dims={"out_color": color.shape, "out_cov": cov.shape},
+        )  # fmt: skip
 
-    (out,) = _by_platform(run, image, pair_t, pair_edge)
-    return out
+    out_color, out_cov = _by_platform(run, color, cov, pair_t, pair_edge)
+    return out_color, out_cov
 
 
-def antialias_bwd_ffi(image, pair_t, pair_edge, verts, g_out):
-    """-> (g_verts (B, V, 3), g_image (B, H, W, C))."""
+def antialias_bwd_ffi(color, cov, pair_t, pair_edge, verts, g_color, g_cov):
+    """-> (g_verts (B, V, 3), g_color (B, H, W, C), g_cov (B, H, W))."""
 
-    def run(image, pair_t, pair_edge, verts, g_out, cpu):
-        chunk, launch = _pixel_launch(image.shape[:3], cpu)
+    def run(color, cov, pair_t, pair_edge, verts, g_color, g_cov, cpu):
+        chunk, launch = _pixel_launch(cov.shape, cpu)
         g_verts = jnp.zeros(verts.shape, jnp.float32)
-        return _ffi("antialias_bwd", 2, ("g_verts",))(
-            image,
-            pair_t,
-            pair_edge,
-            verts,
-            g_out,
-            chunk,
-            g_verts,
+        return _ffi("antialias_bwd", 3, ("g_verts",))(
+            color, cov, pair_t, pair_edge, verts, g_color, g_cov, chunk, g_verts,
             launch_dims=launch,
-            output_dims={"g_image": image.shape},
-        )
+            output_dims={"g_color": color.shape, "g_cov": cov.shape},
+        )  # fmt: skip
 
-    g_verts, g_image = _by_platform(run, image, pair_t, pair_edge, verts, g_out)
-    return g_verts, g_image
-
-
-def shade_fwd_ffi(
-    tri_id, verts, faces, obj_idx, colors, normals, uvs, textures, tex_hw, has_tex, light, shading
-):
-    """-> (out (B, H, W, 4), depth (B, H, W)); see kernels.shade_fwd for the layouts."""
-
-    def run(*args, cpu):
-        tri_id = args[0]
-        chunk, launch = _pixel_launch(tri_id.shape, cpu)
-        return _ffi("shade_fwd", 2)(
-            *args,
-            tri_id.shape[0],
-            colors.shape[0],
-            chunk,
-            launch_dims=launch,
-            output_dims={"out": (*tri_id.shape, 4), "depth": tri_id.shape},
-        )
-
-    args = (
-        tri_id,
-        verts,
-        faces,
-        obj_idx,
-        colors,
-        normals,
-        uvs,
-        textures,
-        tex_hw,
-        has_tex,
-        light,
-        shading,
+    g_verts, g_color, g_cov = _by_platform(
+        run, color, cov, pair_t, pair_edge, verts, g_color, g_cov
     )
-    out, depth = _by_platform(run, *args)
-    return out, depth
-
-
-def shade_bwd_ffi(
-    tri_id,
-    verts,
-    faces,
-    obj_idx,
-    colors,
-    normals,
-    uvs,
-    textures,
-    tex_hw,
-    has_tex,
-    light,
-    shading,
-    g_out,
-    g_depth,
-):
-    """-> (g_verts (B, V, 3), g_light (B, 3))."""
-
-    def run(*args, cpu):
-        tri_id = args[0]
-        chunk, launch = _pixel_launch(tri_id.shape, cpu)
-        g_verts = jnp.zeros(verts.shape, jnp.float32)
-        g_verts, g_light = _ffi("shade_bwd", 2, ("g_verts",))(
-            *args,
-            tri_id.shape[0],
-            colors.shape[0],
-            chunk,
-            g_verts,
-            launch_dims=launch,
-            output_dims={"g_light": launch},
-        )
-        return g_verts, jnp.sum(g_light, axis=(1, 2))
-
-    args = (
-        tri_id,
-        verts,
-        faces,
-        obj_idx,
-        colors,
-        normals,
-        uvs,
-        textures,
-        tex_hw,
-        has_tex,
-        light,
-        shading,
-        g_out,
-        g_depth,
-    )
-    g_verts, g_light = _by_platform(run, *args)
-    return g_verts, g_light
+    return g_verts, g_color, g_cov

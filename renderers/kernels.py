@@ -87,35 +87,30 @@ def raster_triangle(
     mode: int,
     b: int,
     f: int,
-    fi: wp.vec3i,
-    verts: wp.array2d(dtype=wp.vec3),
+    v0: wp.vec3,
+    v1: wp.vec3,
+    v2: wp.vec3,
+    x0: int,
+    x1: int,
+    y0: int,
+    y1: int,
+    cull: float,
     zbuf: wp.array3d(dtype=float),
     tri_id: wp.array3d(dtype=wp.int32),
 ):
-    v0, v1, v2 = verts[b, fi[0]], verts[b, fi[1]], verts[b, fi[2]]
-    if not (v0[2] > 0.0 and v1[2] > 0.0 and v2[2] > 0.0):
-        return
     c0, s0 = canon_edge(xy(v1), xy(v2))
     c1, s1 = canon_edge(xy(v2), xy(v0))
     c2, s2 = canon_edge(xy(v0), xy(v1))
     area = eval_edge(c2, s2, v2[0], v2[1])
     if not (wp.abs(area) > 1e-12):  # degenerate (or NaN)
         return
+    if area * cull > 0.0:  # back face of a closed mesh
+        return
     sa = wp.sign(area)
     s0 = s0 * sa
     s1 = s1 * sa
     s2 = s2 * sa
     iz0, iz1, iz2 = 1.0 / v0[2], 1.0 / v1[2], 1.0 / v2[2]
-    height = zbuf.shape[1]
-    width = zbuf.shape[2]
-    fx0 = wp.clamp(wp.min(wp.min(v0[0], v1[0]), v2[0]), -1.0, float(width))
-    fx1 = wp.clamp(wp.max(wp.max(v0[0], v1[0]), v2[0]), -1.0, float(width))
-    fy0 = wp.clamp(wp.min(wp.min(v0[1], v1[1]), v2[1]), -1.0, float(height))
-    fy1 = wp.clamp(wp.max(wp.max(v0[1], v1[1]), v2[1]), -1.0, float(height))
-    x0 = wp.max(int(wp.ceil(fx0)), 0)
-    x1 = wp.min(int(wp.floor(fx1)), width - 1)
-    y0 = wp.max(int(wp.ceil(fy0)), 0)
-    y1 = wp.min(int(wp.floor(fy1)), height - 1)
     for y in range(y0, y1 + 1):
         py = float(y)
         for x in range(x0, x1 + 1):
@@ -141,6 +136,7 @@ def rasterize(
     verts: wp.array2d(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.vec3i),
     obj_idx: wp.array(dtype=wp.int32),
+    cull: wp.array(dtype=float),
     num_crops: int,
     num_objects: int,
     chunk: int,
@@ -150,16 +146,41 @@ def rasterize(
 ):
     """Launch (B, ceil(F / chunk)): each thread rasterises ``chunk`` triangles of one crop.
 
-    CPU: one thread per crop (chunk = F), MODE_SERIAL. CUDA: one thread per triangle, a
-    MODE_DEPTH launch then a MODE_ID launch on the same buffers.
+    cull (B,): triangles whose screen area has this sign are skipped (back faces of closed
+    meshes; 0 keeps all). CPU: one thread per crop (chunk = F), MODE_SERIAL. CUDA: one thread
+    per triangle, a MODE_DEPTH launch then a MODE_ID launch on the same buffers.
     """
     b, cf = wp.tid()
     row = mesh_row(b, obj_idx, num_crops, num_objects)
     if row < 0:
         return
+    height = zbuf.shape[1]
+    width = zbuf.shape[2]
+    fwidth = float(width)
+    fheight = float(height)
+    cull_b = cull[b]
     f_end = wp.min(faces.shape[1], (cf + 1) * chunk)
     for f in range(cf * chunk, f_end):
-        raster_triangle(mode, b, f, faces[row, f], verts, zbuf, tri_id)
+        fi = faces[row, f]
+        v0 = verts[b, fi[0]]
+        v1 = verts[b, fi[1]]
+        v2 = verts[b, fi[2]]
+        if not (v0[2] > 0.0 and v1[2] > 0.0 and v2[2] > 0.0):
+            continue
+        # pixel centres inside the bounding box, clipped to the crop (cheap rejection first)
+        x0 = wp.max(int(wp.ceil(wp.clamp(wp.min(wp.min(v0[0], v1[0]), v2[0]), -1.0, fwidth))), 0)
+        x1 = wp.min(
+            int(wp.floor(wp.clamp(wp.max(wp.max(v0[0], v1[0]), v2[0]), -1.0, fwidth))), width - 1
+        )
+        if x0 > x1:
+            continue
+        y0 = wp.max(int(wp.ceil(wp.clamp(wp.min(wp.min(v0[1], v1[1]), v2[1]), -1.0, fheight))), 0)
+        y1 = wp.min(
+            int(wp.floor(wp.clamp(wp.max(wp.max(v0[1], v1[1]), v2[1]), -1.0, fheight))), height - 1
+        )
+        if y0 > y1:
+            continue
+        raster_triangle(mode, b, f, v0, v1, v2, x0, x1, y0, y1, cull_b, zbuf, tri_id)
 
 
 @wp.func
@@ -403,8 +424,10 @@ def shade_fwd(
     has_tex: wp.array(dtype=wp.int32),
     light: wp.array(dtype=wp.vec3),
     shading: wp.array(dtype=wp.vec2),
+    background: wp.array4d(dtype=float),
     num_crops: int,
     num_objects: int,
+    bg_per_crop: int,
     chunk: int,
     out: wp.array4d(dtype=float),
     depth: wp.array3d(dtype=float),
@@ -413,11 +436,17 @@ def shade_fwd(
 
     colors, normals (O, V) vec3; uvs (O, V) vec2; textures (O, Ht, Wt, 3); tex_hw (O,) vec2i;
     has_tex (O,) int32; light (B,) vec3 unit direction to the light in the object frame;
-    shading (B,) vec2 (ambient, diffuse). out (B, H, W, 4) = (rgb, 1) where covered, else 0;
-    depth (B, H, W) metres, 0 where empty. Launch (B, H, ceil(W / chunk)).
+    shading (B,) vec2 (ambient, diffuse); background (Bb, Hb, Wb, 3) with Bb in {1, B} (set
+    bg_per_crop when B), Hb in {1, H}, Wb in {1, W}. out (B, H, W, 3) rgb, the background where
+    empty; depth (B, H, W) metres, 0 where empty. Launch (B, H, ceil(W / chunk)).
     """
     b, y, cx = wp.tid()
     row = mesh_row(b, obj_idx, num_crops, num_objects)
+    bg_b = b // num_crops
+    if bg_per_crop != 0:
+        bg_b = b
+    bg_y = wp.min(y, background.shape[1] - 1)
+    bg_wmax = background.shape[2] - 1
     l_obj = light[b]
     ambient = shading[b][0]
     diffuse = shading[b][1]
@@ -425,8 +454,9 @@ def shade_fwd(
     for x in range(cx * chunk, x_end):
         t = tri_id[b, y, x]
         if t < 0 or row < 0:
-            for c in range(4):
-                out[b, y, x, c] = 0.0
+            bg_x = wp.min(x, bg_wmax)
+            for c in range(3):
+                out[b, y, x, c] = background[bg_b, bg_y, bg_x, c]
             depth[b, y, x] = 0.0
             continue
         fi = faces[row, t]
@@ -441,7 +471,6 @@ def shade_fwd(
         out[b, y, x, 0] = rgb[0]
         out[b, y, x, 1] = rgb[1]
         out[b, y, x, 2] = rgb[2]
-        out[b, y, x, 3] = 1.0
         depth[b, y, x] = d
 
 
@@ -649,8 +678,7 @@ def silhouette_pairs(
         for d in range(2):
             oy = y + d
             ox = x + 1 - d
-            pair_t[b, y, x, d] = -1.0
-            pair_edge[b, y, x, d] = wp.vec3i(-1, -1, 1)
+            pair_t[b, y, x, d] = -1.0  # pair_edge stays unwritten (unread) without a hit
             if ox >= width or oy >= height:
                 continue
             # Cheap rejections first: entering analyse_pair initialises all of its (many)
@@ -727,37 +755,53 @@ def blend_weights(alpha: wp.vec4):
     return w, m, s, n_max
 
 
+@wp.func
+def any_pair(pair_t: wp.array4d(dtype=float), b: int, y: int, x: int) -> bool:
+    """Whether any of the 4 pairs of pixel (y, x) has a silhouette crossing."""
+    if pair_t[b, y, x, 0] >= 0.0 or pair_t[b, y, x, 1] >= 0.0:
+        return True
+    if x > 0:
+        if pair_t[b, y, x - 1, 0] >= 0.0:
+            return True
+    if y > 0:
+        if pair_t[b, y - 1, x, 1] >= 0.0:
+            return True
+    return False
+
+
 @wp.kernel
 def antialias_fwd(
-    image: wp.array4d(dtype=float),
+    color: wp.array4d(dtype=float),
+    cov: wp.array3d(dtype=float),
     pair_t: wp.array4d(dtype=float),
     pair_edge: wp.array4d(dtype=wp.vec3i),
     chunk: int,
-    out: wp.array4d(dtype=float),
+    out_color: wp.array4d(dtype=float),
+    out_cov: wp.array3d(dtype=float),
 ):
-    """out = image + sum_d w_d (C_neighbour_d - C_self) (gather form; see ``antialias.py``).
-
-    Launch (B, H, ceil(W / chunk)).
-    """
+    """out = in + sum_d w_d (in_neighbour_d - in) for the colour channels and the coverage
+    (gather form; see ``antialias.py``). Launch (B, H, ceil(W / chunk))."""
     b, y, cx = wp.tid()
-    num_c = image.shape[3]
-    height = image.shape[1]
-    width = image.shape[2]
+    num_c = color.shape[3]
+    height = color.shape[1]
+    width = color.shape[2]
     x_end = wp.min(width, (cx + 1) * chunk)
     for x in range(cx * chunk, x_end):
         for c in range(num_c):
-            out[b, y, x, c] = image[b, y, x, c]
-        alpha, recv = receiver_alphas(pair_t, pair_edge, b, y, x)
-        if recv[0] + recv[1] + recv[2] + recv[3] == 0.0:
+            out_color[b, y, x, c] = color[b, y, x, c]
+        out_cov[b, y, x] = cov[b, y, x]
+        if not any_pair(pair_t, b, y, x):
             continue
+        alpha, recv = receiver_alphas(pair_t, pair_edge, b, y, x)
         w, m, s, n_max = blend_weights(alpha)
         for d in range(4):
             if w[d] > 0.0:
                 ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
                 for c in range(num_c):
-                    out[b, y, x, c] = out[b, y, x, c] + w[d] * (
-                        image[b, oy, ox, c] - image[b, y, x, c]
+                    out_color[b, y, x, c] = out_color[b, y, x, c] + w[d] * (
+                        color[b, oy, ox, c] - color[b, y, x, c]
                     )
+                out_cov[b, y, x] = out_cov[b, y, x] + w[d] * (cov[b, oy, ox] - cov[b, y, x])
 
 
 @wp.func
@@ -776,27 +820,33 @@ def crossing_grad(a: wp.vec2, bb: wp.vec2, pf: wp.vec2, po: wp.vec2, gt: float):
 
 @wp.kernel
 def antialias_bwd(
-    image: wp.array4d(dtype=float),
+    color: wp.array4d(dtype=float),
+    cov: wp.array3d(dtype=float),
     pair_t: wp.array4d(dtype=float),
     pair_edge: wp.array4d(dtype=wp.vec3i),
     verts: wp.array2d(dtype=wp.vec3),
-    g_out: wp.array4d(dtype=float),
+    g_out_color: wp.array4d(dtype=float),
+    g_out_cov: wp.array3d(dtype=float),
     chunk: int,
     g_verts: wp.array2d(dtype=wp.vec3),
-    g_image: wp.array4d(dtype=float),
+    g_color: wp.array4d(dtype=float),
+    g_cov: wp.array3d(dtype=float),
 ):
-    """Adjoint of antialias_fwd. g_image in gather form (this pixel as receiver, and as donor
-    to each neighbour that receives from it); each pair's crossing gradient goes to g_verts
-    (starts at 0) once, from its receiver."""
+    """Adjoint of antialias_fwd. g_color / g_cov in gather form (this pixel as receiver, and
+    as donor to each neighbour that receives from it); each pair's crossing gradient goes to
+    g_verts (starts at 0) once, from its receiver."""
     b, y, cx = wp.tid()
-    num_c = image.shape[3]
-    height = image.shape[1]
-    width = image.shape[2]
+    num_c = color.shape[3]
+    height = color.shape[1]
+    width = color.shape[2]
     x_end = wp.min(width, (cx + 1) * chunk)
     for x in range(cx * chunk, x_end):
         for c in range(num_c):
-            g_image[b, y, x, c] = g_out[b, y, x, c]
-        # as donor: neighbour r takes w_r[back] of this pixel's colour
+            g_color[b, y, x, c] = g_out_color[b, y, x, c]
+        g_cov[b, y, x] = g_out_cov[b, y, x]
+        if not any_pair(pair_t, b, y, x):
+            continue
+        # as donor: neighbour r takes w_r[back] of this pixel's values
         for d in range(4):
             ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
             if not ok:
@@ -809,7 +859,8 @@ def antialias_bwd(
                 continue
             w_r, m_r, s_r, n_r = blend_weights(alpha_r)
             for c in range(num_c):
-                g_image[b, y, x, c] = g_image[b, y, x, c] + w_r[back] * g_out[b, oy, ox, c]
+                g_color[b, y, x, c] = g_color[b, y, x, c] + w_r[back] * g_out_color[b, oy, ox, c]
+            g_cov[b, y, x] = g_cov[b, y, x] + w_r[back] * g_out_cov[b, oy, ox]
         # as receiver
         alpha, recv = receiver_alphas(pair_t, pair_edge, b, y, x)
         if recv[0] + recv[1] + recv[2] + recv[3] == 0.0:
@@ -821,8 +872,10 @@ def antialias_bwd(
                 ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
                 gw = float(0.0)
                 for c in range(num_c):
-                    gw += g_out[b, y, x, c] * (image[b, oy, ox, c] - image[b, y, x, c])
-                    g_image[b, y, x, c] = g_image[b, y, x, c] - w[d] * g_out[b, y, x, c]
+                    gw += g_out_color[b, y, x, c] * (color[b, oy, ox, c] - color[b, y, x, c])
+                    g_color[b, y, x, c] = g_color[b, y, x, c] - w[d] * g_out_color[b, y, x, c]
+                gw += g_out_cov[b, y, x] * (cov[b, oy, ox] - cov[b, y, x])
+                g_cov[b, y, x] = g_cov[b, y, x] - w[d] * g_out_cov[b, y, x]
                 g_w[d] = gw
         if s <= 0.0:
             continue

@@ -204,6 +204,13 @@ def mesh_diameter(mesh: Mesh) -> float:
     return best
 
 
+def is_closed(mesh: Mesh) -> bool:
+    """Watertight, consistently wound and outward facing (positive volume), after welding
+    vertices at identical positions (UV / colour seams)."""
+    welded = trimesh.Trimesh(mesh.vertices.astype(np.float64), mesh.faces, process=True)
+    return bool(welded.is_volume)
+
+
 def mesh_topology(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Edge adjacency for silhouette detection.
 
@@ -255,6 +262,8 @@ class MeshBatch:
       points (O, M, 3) float32 m surface samples; diameter (O,) float32 m;
       bbox_min, bbox_max (O, 3) float32 m;
       face_neighbors, face_opposite (O, Fmax, 3) int32 (see :func:`mesh_topology`);
+      closed (O,) bool: watertight with consistent outward winding (after welding equal
+      positions), so back faces are never visible from outside and the rasteriser skips them;
       textured: static bool, whether any object has a texture (skips texture sampling if not).
     """
 
@@ -273,6 +282,7 @@ class MeshBatch:
     bbox_max: jnp.ndarray
     face_neighbors: jnp.ndarray
     face_opposite: jnp.ndarray
+    closed: jnp.ndarray
     textured: bool = flax.struct.field(pytree_node=False, default=False)
 
     @property
@@ -310,6 +320,7 @@ def stack_meshes(meshes: Sequence[Mesh], num_points: int = 10000, seed: int = 0)
     has_texture = np.zeros(num_o, bool)
     neighbors = np.full((num_o, f_max, 3), -1, np.int32)
     opposite = np.full((num_o, f_max, 3), -1, np.int32)
+    closed = np.zeros(num_o, bool)
     for o, m in enumerate(meshes):
         nv, nf = len(m.vertices), len(m.faces)
         vertices[o, :nv] = m.vertices
@@ -324,6 +335,7 @@ def stack_meshes(meshes: Sequence[Mesh], num_points: int = 10000, seed: int = 0)
             texture_hw[o] = (h, w)
             has_texture[o] = True
         neighbors[o, :nf], opposite[o, :nf] = mesh_topology(m.vertices, m.faces)
+        closed[o] = is_closed(m)
     return MeshBatch(
         vertices=jnp.asarray(vertices),
         faces=jnp.asarray(faces),
@@ -342,5 +354,6 @@ def stack_meshes(meshes: Sequence[Mesh], num_points: int = 10000, seed: int = 0)
         bbox_max=jnp.asarray(np.stack([m.bbox_max for m in meshes])),
         face_neighbors=jnp.asarray(neighbors),
         face_opposite=jnp.asarray(opposite),
+        closed=jnp.asarray(closed),
         textured=bool(has_texture.any()),
     )

@@ -51,6 +51,7 @@ def rasterize(
     num_objects: int,
     height: int,
     width: int,
+    cull: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Visible triangle and z-buffer per pixel.
 
@@ -58,9 +59,22 @@ def rasterize(
       verts_scr: (B, V, 3) float32 from ``project_vertices``.
       faces: (O, F, 3) int32; rows (0, 0, 0) are padding.
       obj_idx: (B,) int32 object of each crop.
+      cull: (B,) float32 or None: skip triangles whose screen-space signed area (cross product
+        of the edges in pixel coordinates) has this sign; ``backface_cull_sign`` gives the
+        value that removes the back faces of closed meshes. 0 / None keeps every triangle.
     Returns:
       tri_id (B, H, W) int32, index into ``faces[obj_idx[b]]``, -1 where empty;
       zbuf (B, H, W) float32 metres of the nearest surface, 3e38 where empty.
     """
     verts_scr = jax.lax.stop_gradient(verts_scr)
-    return interop.rasterize_ffi(verts_scr, faces, obj_idx, num_objects, height, width)
+    if cull is None:
+        cull = jnp.zeros(verts_scr.shape[0], jnp.float32)
+    cull = jax.lax.stop_gradient(cull.astype(jnp.float32))
+    return interop.rasterize_ffi(verts_scr, faces, obj_idx, cull, num_objects, height, width)
+
+
+def backface_cull_sign(closed: jax.Array, K: jax.Array) -> jax.Array:
+    """(B,) cull sign for ``rasterize``: closed (B,) bool (outward-oriented closed mesh, see
+    ``MeshBatch.closed``), K (B, 3, 3). A triangle whose outward normal points away from the
+    camera projects with positive signed area when fx * fy > 0 (x right, y down)."""
+    return jnp.where(closed, jnp.sign(K[:, 0, 0] * K[:, 1, 1]), 0.0).astype(jnp.float32)

@@ -5,6 +5,9 @@ Pipeline (nvdiffrast style, each step its own module):
   (interpolation, texture, Lambertian light; Warp + hand-written adjoint) -> background (JAX)
   -> antialias.antialias (Warp + hand-written adjoint) for silhouette gradients.
 
+Back faces of closed meshes (``MeshBatch.closed``) are not rasterised: they are never visible
+from outside, and skipping them halves the raster work.
+
 Shading: rgb = albedo * (ambient + diffuse * max(0, <n, l>)), with n the interpolated vertex
 normal and l = ``light_dir_cam`` the unit direction from the surface towards the light, camera
 frame (the default (0, 0, -1) is a headlight). It is evaluated in the object frame
@@ -22,7 +25,7 @@ import jax.numpy as jnp
 from renderers import antialias as aa_mod
 from renderers import shade as shade_mod
 from renderers.mesh import MeshBatch
-from renderers.raster import project_vertices, rasterize
+from renderers.raster import backface_cull_sign, project_vertices, rasterize
 
 
 @flax.struct.dataclass
@@ -72,8 +75,8 @@ def render(
       K: (B, 3, 3) intrinsics of the crop, pixels (pixel (i, j) centre at x=j, y=i).
       height, width: static crop size (any, e.g. 480 x 640 for whole scene images).
       light_dir_cam: (3,) or (B, 3) direction towards the light, camera frame (normalised here).
-      ambient, diffuse: shading weights (see module docstring).
-      background: scalar, (3,) or (B, H, W, 3) colour of empty pixels.
+      ambient, diffuse: shading weights, scalars or (B,) (see module docstring).
+      background: scalar, (3,) or (B, H, W, 3) colour of empty pixels (no gradient).
       antialias: blend across silhouettes (soft mask and silhouette gradients); False gives
         the hard raster (mask = tri_id >= 0 as float).
       stop_gradient: no gradient through the render (as in DeepIM).
@@ -82,7 +85,9 @@ def render(
         interpolation / antialiasing in jax.numpy; same results, much slower on CPU).
     Returns:
       RenderOutput (see its docstring). Works under jit (height/width/flags static), vmap, grad.
-      Vertex colours and textures get no gradient.
+      Gradients reach R, t, K and light_dir_cam; vertex colours, textures, shading weights and
+      the background get none. rgb stays in [0, 1] when the mesh colours and the background do
+      and ambient + diffuse <= 1 (blending is a convex combination; nothing is clipped).
     """
     num_b = jnp.shape(obj_idx)[0] if jnp.ndim(obj_idx) == 1 else None
     _check("obj_idx", obj_idx, (None,))
@@ -118,33 +123,18 @@ def render(
 
     faces = jnp.where(meshes.face_mask[..., None], meshes.faces, 0)
     verts_scr = project_vertices(meshes.vertices[obj_idx], R, t, K, near_m)
-    tri_id, zbuf = rasterize(verts_scr, faces, obj_idx, meshes.num_objects, height, width)
+    cull = backface_cull_sign(meshes.closed[obj_idx], K)
+    tri_id, zbuf = rasterize(verts_scr, faces, obj_idx, meshes.num_objects, height, width, cull)
 
     light = jnp.broadcast_to(light, (num_b, 3))
     light = light * jax.lax.rsqrt(jnp.maximum(jnp.sum(light * light, -1, keepdims=True), 1e-24))
     light_obj = jnp.sum(R * light[:, :, None], axis=1)  # R^T l
     ambient = jnp.broadcast_to(jnp.asarray(ambient, jnp.float32), (num_b,))
     diffuse = jnp.broadcast_to(jnp.asarray(diffuse, jnp.float32), (num_b,))
-    img, depth = shade(tri_id, verts_scr, faces, obj_idx, meshes, light_obj, ambient, diffuse)
-
-    covered = tri_id >= 0
-    bg = jnp.broadcast_to(bg if bg.ndim else bg[None], (num_b, height, width, 3))
-    bg = jnp.concatenate([bg, jnp.zeros((num_b, height, width, 1), jnp.float32)], -1)
-    img = jnp.where(covered[..., None], img, bg)
+    bg = jnp.broadcast_to(bg, (1, 1, 1, 3)) if bg.ndim < 4 else bg
+    rgb, depth = shade(tri_id, verts_scr, faces, obj_idx, meshes, light_obj, ambient, diffuse, bg)
+    mask = (tri_id >= 0).astype(jnp.float32)
     if antialias:
-        img = antialias_fn(
-            img,
-            tri_id,
-            zbuf,
-            verts_scr,
-            faces,
-            meshes.face_neighbors,
-            meshes.face_opposite,
-            obj_idx,
-        )
-    return RenderOutput(
-        rgb=jnp.clip(img[..., :3], 0.0, 1.0),
-        depth=depth,
-        mask=jnp.clip(img[..., 3], 0.0, 1.0),
-        tri_id=tri_id,
-    )
+        nbr, opp = meshes.face_neighbors, meshes.face_opposite
+        rgb, mask = antialias_fn(rgb, mask, tri_id, zbuf, verts_scr, faces, nbr, opp, obj_idx)
+    return RenderOutput(rgb=rgb, depth=depth, mask=mask, tri_id=tri_id)

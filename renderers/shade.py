@@ -7,10 +7,11 @@ Per covered pixel, with perspective-correct weights w_k of the visible triangle 
   rgb = albedo * (ambient + diffuse * max(cos, 0))
 where l_obj = R^T l_cam is the unit direction towards the light in the object frame. Texture
 lookup is bilinear and wraps, at texel (u (Wt - 1), (1 - v) (Ht - 1)) (trimesh's convention).
-The output is (rgb, 1) where a triangle is visible and 0 elsewhere, plus the depth.
+Empty pixels get the background colour. Also returns the depth (0 where empty).
 
 Gradients flow to the screen vertices (through the weights, the uv and the depth) and to l_obj
-(hence to the rotation); vertex colours, normals, uv and textures are constants.
+(hence to the rotation); vertex colours, normals, uv, textures and the background are
+constants.
 
 ``shade`` fuses all of it into one Warp kernel with a hand-written adjoint (``jax.custom_vjp``),
 which avoids XLA's slow strided channel slices and gathers on CPU; ``shade_reference`` builds
@@ -61,6 +62,7 @@ def shade_reference(
     light_obj: jax.Array,
     ambient: jax.Array,
     diffuse: jax.Array,
+    background: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
     """Pure-JAX ``shade``; same arguments and results."""
     attrs = [meshes.vertex_colors, meshes.vertex_normals]
@@ -77,9 +79,8 @@ def shade_reference(
     inv_len = jax.lax.rsqrt(jnp.maximum(jnp.sum(n * n, -1), 1e-24))
     cos = jnp.sum(n * light_obj[:, None, None, :], -1) * inv_len
     shade = ambient[:, None, None] + diffuse[:, None, None] * jnp.maximum(cos, 0.0)
-    covered = (tri_id >= 0)[..., None]
-    rgb = jnp.where(covered, albedo * shade[..., None], 0.0)
-    return jnp.concatenate([rgb, covered.astype(jnp.float32)], -1), depth
+    bg = jnp.broadcast_to(jax.lax.stop_gradient(background), albedo.shape)
+    return jnp.where((tri_id >= 0)[..., None], albedo * shade[..., None], bg), depth
 
 
 def _mesh_args(meshes: MeshBatch):
@@ -94,31 +95,32 @@ def _mesh_args(meshes: MeshBatch):
 
 
 @jax.custom_vjp
-def _shade_warp(verts_scr, light_obj, tri_id, faces, obj_idx, mesh_args, shading):
-    return interop.shade_fwd_ffi(tri_id, verts_scr, faces, obj_idx, *mesh_args, light_obj, shading)
+def _shade_warp(verts_scr, light_obj, tri_id, faces, obj_idx, mesh_args, shading, background):
+    args = (tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, background)
+    return interop.shade_fwd_ffi(*args)
 
 
-def _shade_fwd(verts_scr, light_obj, tri_id, faces, obj_idx, mesh_args, shading):
-    out = interop.shade_fwd_ffi(tri_id, verts_scr, faces, obj_idx, *mesh_args, light_obj, shading)
-    return out, (verts_scr, light_obj, tri_id, faces, obj_idx, mesh_args, shading)
+def _shade_fwd(verts_scr, light_obj, tri_id, faces, obj_idx, mesh_args, shading, background):
+    args = (tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, background)
+    return interop.shade_fwd_ffi(*args), args
 
 
 def _shade_bwd(res, g):
-    verts_scr, light_obj, tri_id, faces, obj_idx, mesh_args, shading = res
-    g_out, g_depth = g
+    tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, _ = res
+    g_rgb, g_depth = g
     g_verts, g_light = interop.shade_bwd_ffi(
         tri_id,
         verts_scr,
         faces,
         obj_idx,
-        *mesh_args,
+        mesh_args,
         light_obj,
         shading,
-        g_out.astype(jnp.float32),
+        g_rgb.astype(jnp.float32),
         g_depth.astype(jnp.float32),
     )
     no_grad = jax.tree.map(lambda _: None, mesh_args)
-    return g_verts, g_light, None, None, None, no_grad, None
+    return g_verts, g_light, None, None, None, no_grad, None, None
 
 
 _shade_warp.defvjp(_shade_fwd, _shade_bwd)
@@ -133,6 +135,7 @@ def shade(
     light_obj: jax.Array,
     ambient: jax.Array,
     diffuse: jax.Array,
+    background: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
     """Shade every covered pixel (see module docstring).
 
@@ -143,12 +146,22 @@ def shade(
       meshes: MeshBatch (colours, normals, uv, textures; no gradient).
       light_obj: (B, 3) float32 unit direction towards the light, object frame, differentiable.
       ambient, diffuse: (B,) float32 shading weights (no gradient).
+      background: (Bb, Hb, Wb, 3) float32 with Bb in {1, B}, Hb in {1, H}, Wb in {1, W}
+        (broadcast), no gradient.
     Returns:
-      image (B, H, W, 4) float32, (rgb, 1) where covered and 0 elsewhere; depth (B, H, W)
-      float32 metres, 0 where empty.
+      rgb (B, H, W, 3) float32, background where empty; depth (B, H, W) float32 metres, 0
+      where empty.
     """
     shading = jax.lax.stop_gradient(jnp.stack([ambient, diffuse], -1).astype(jnp.float32))
     mesh_args = jax.lax.stop_gradient(_mesh_args(meshes))
+    background = jax.lax.stop_gradient(background.astype(jnp.float32))
     return _shade_warp(
-        verts_scr, light_obj.astype(jnp.float32), tri_id, faces, obj_idx, mesh_args, shading
+        verts_scr,
+        light_obj.astype(jnp.float32),
+        tri_id,
+        faces,
+        obj_idx,
+        mesh_args,
+        shading,
+        background,
     )
