@@ -32,7 +32,7 @@ import renderers
 from renderers import antialias as aa_mod
 from renderers import interop
 from renderers import shade as shade_mod
-from renderers.raster import project_vertices, rasterize
+from renderers.raster import backface_cull_sign, project_vertices, rasterize
 
 
 def device_name() -> str:
@@ -139,37 +139,41 @@ def bench_stages(mesh, batch: int, size: int, repeats: int) -> dict:
     light = jnp.tile(jnp.array([[0.0, 0.0, -1.0]]), (batch, 1))
     amb = jnp.full((batch,), 0.4)
     dif = jnp.full((batch,), 0.6)
-    img, _ = shade_mod.shade(tri, verts, faces, obj, meshes, light, amb, dif)
+    bg = jnp.zeros((1, 1, 1, 3))
+    rgb, _ = shade_mod.shade(tri, verts, faces, obj, meshes, light, amb, dif, bg)
+    cov = (tri >= 0).astype(jnp.float32)
     nbr, opp = meshes.face_neighbors, meshes.face_opposite
     pair_t, pair_edge = interop.silhouette_pairs_ffi(tri, zbuf, verts, faces, nbr, opp, obj)
     mesh_args = shade_mod._mesh_args(meshes)
     shading = jnp.stack([amb, dif], -1)
-    ones4 = jnp.ones_like(img)
+    ones3, ones1 = jnp.ones_like(rgb), jnp.ones_like(cov)
+    cull = backface_cull_sign(meshes.closed[obj], K)
     stages = {
         "project": (lambda R, t: project_vertices(meshes.vertices[obj], R, t, K), (R, t)),
-        "rasterize": (lambda v: rasterize(v, faces, obj, 1, size, size), (verts,)),
+        "rasterize": (lambda v: rasterize(v, faces, obj, 1, size, size, cull), (verts,)),
+        "rasterize (no culling)": (lambda v: rasterize(v, faces, obj, 1, size, size), (verts,)),
         "shade": (
-            lambda v: shade_mod.shade(tri, v, faces, obj, meshes, light, amb, dif),
+            lambda v: shade_mod.shade(tri, v, faces, obj, meshes, light, amb, dif, bg),
             (verts,),
         ),
         "silhouette_pairs": (
             lambda v: interop.silhouette_pairs_ffi(tri, zbuf, v, faces, nbr, opp, obj),
             (verts,),
         ),
-        "blend": (lambda im: interop.antialias_fwd_ffi(im, pair_t, pair_edge), (img,)),
+        "blend": (lambda c: interop.antialias_fwd_ffi(c, cov, pair_t, pair_edge), (rgb,)),
         "shade_adjoint": (
             lambda v: interop.shade_bwd_ffi(
-                tri, v, faces, obj, *mesh_args, light, shading, ones4, ones4[..., 0]
+                tri, v, faces, obj, mesh_args, light, shading, ones3, ones1
             ),
             (verts,),
         ),
         "blend_adjoint": (
-            lambda im: interop.antialias_bwd_ffi(im, pair_t, pair_edge, verts, ones4),
-            (img,),
+            lambda c: interop.antialias_bwd_ffi(c, cov, pair_t, pair_edge, verts, ones3, ones1),
+            (rgb,),
         ),
         "antialias (jax reference)": (
-            lambda im: aa_mod.antialias_reference(im, tri, zbuf, verts, faces, nbr, opp, obj),
-            (img,),
+            lambda c: aa_mod.antialias_reference(c, cov, tri, zbuf, verts, faces, nbr, opp, obj),
+            (rgb,),
         ),
     }
     res = {}

@@ -5,7 +5,7 @@ pixels that an object edge crosses. We blend colours across silhouette edges by 
 lies from the pixel centres, which makes the image a continuous function of the vertex positions:
 
 1. For every pair of 4-neighbour pixels P, Q (Q right of or below P) whose triangles differ and
-   are not edge-adjacent in the mesh, the *front* pixel F is the covered one, or the nearer one
+   do not share a vertex (neighbouring triangles of one surface), the *front* pixel F is the covered one, or the nearer one
    (z-buffer) if both are covered; O is the other. Starting at F's triangle we walk along the
    segment F -> O (at most ``MAX_WALK`` triangles, through the mesh's edge adjacency) to the
    edge where it leaves the triangle; a boundary edge, or an edge whose neighbouring triangle
@@ -83,9 +83,10 @@ def _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
     pf = jnp.where(front_p[..., None], pxy[None], qxy[None])
     po = jnp.where(front_p[..., None], qxy[None], pxy[None])
 
-    both = (tp >= 0) & (tq >= 0)
-    adjacent = both & jnp.any(_gather_rows(nbr_b, jnp.maximum(tp, 0)) == tq[..., None], axis=-1)
-    active = (tp != tq) & ~adjacent
+    fp = _gather_rows(faces_b, jnp.maximum(tp, 0))
+    fq = _gather_rows(faces_b, jnp.maximum(tq, 0))
+    shared = jnp.any(fp[..., :, None] == fq[..., None, :], axis=(-2, -1))
+    active = (tp != tq) & ~((tp >= 0) & (tq >= 0) & shared)
     xy = verts_scr[..., :2]
 
     def step(_, carry):
@@ -218,14 +219,14 @@ def antialias(
     """Blend colours and coverage across silhouette edges (see module docstring).
 
     Args:
-      color: (B, H, W, C) float32 before blending (background filled in), differentiable.
+      color: (B, H, W, 3) float32 before blending (background filled in), differentiable.
       coverage: (B, H, W) float32, usually ``tri_id >= 0``, differentiable.
       tri_id, zbuf: (B, H, W) from ``raster.rasterize`` (no gradient).
       verts_scr: (B, V, 3) float32 screen vertices, differentiable in (x, y).
       faces, neighbors, opposite: (O, F, 3) int32 (``MeshBatch.faces`` / ``face_neighbors`` /
         ``face_opposite``); obj_idx (B,) int32.
     Returns:
-      color (B, H, W, C), coverage (B, H, W): antialiased (the soft mask from the coverage).
+      color (B, H, W, 3), coverage (B, H, W): antialiased (the soft mask from the coverage).
     """
     pair_t, pair_edge = interop.silhouette_pairs_ffi(
         tri_id,

@@ -122,7 +122,7 @@ def shade_fwd_ffi(tri_id, verts, faces, obj_idx, mesh_args, light, shading, back
             tri_id, verts, faces, obj_idx, *mesh_args, light, shading, background,
             tri_id.shape[0], mesh_args[0].shape[0], bg_per_crop, chunk,
             launch_dims=launch,
-            output_dims={"out": (*tri_id.shape, 3), "depth": tri_id.shape},
+            output_dims={"out": tri_id.shape, "depth": tri_id.shape},
         )  # fmt: skip
 
     args = (tri_id, verts, faces, obj_idx, mesh_args, light, shading, background)
@@ -166,14 +166,14 @@ def silhouette_pairs_ffi(tri_id, zbuf, verts, faces, neighbors, opposite, obj_id
 
 
 def antialias_fwd_ffi(color, cov, pair_t, pair_edge):
-    """-> (color (B, H, W, C), cov (B, H, W)) blended."""
+    """color (B, H, W, 3), cov (B, H, W) -> both blended."""
 
     def run(color, cov, pair_t, pair_edge, cpu):
         chunk, launch = _pixel_launch(cov.shape, cpu)
         return _ffi("antialias_fwd", 2)(
             color, cov, pair_t, pair_edge, chunk,
             launch_dims=launch,
-            output_dims={"out_color": color.shape, "out_cov": cov.shape},
+            output_dims={"out_color": cov.shape, "out_cov": cov.shape},
         )  # fmt: skip
 
     out_color, out_cov = _by_platform(run, color, cov, pair_t, pair_edge)
@@ -181,7 +181,7 @@ def antialias_fwd_ffi(color, cov, pair_t, pair_edge):
 
 
 def antialias_bwd_ffi(color, cov, pair_t, pair_edge, verts, g_color, g_cov):
-    """-> (g_verts (B, V, 3), g_color (B, H, W, C), g_cov (B, H, W))."""
+    """-> (g_verts (B, V, 3), g_color (B, H, W, 3), g_cov (B, H, W))."""
 
     def run(color, cov, pair_t, pair_edge, verts, g_color, g_cov, cpu):
         chunk, launch = _pixel_launch(cov.shape, cpu)
@@ -189,7 +189,7 @@ def antialias_bwd_ffi(color, cov, pair_t, pair_edge, verts, g_color, g_cov):
         return _ffi("antialias_bwd", 3, ("g_verts",))(
             color, cov, pair_t, pair_edge, verts, g_color, g_cov, chunk, g_verts,
             launch_dims=launch,
-            output_dims={"g_color": color.shape, "g_cov": cov.shape},
+            output_dims={"g_color": cov.shape, "g_cov": cov.shape},
         )  # fmt: skip
 
     g_verts, g_color, g_cov = _by_platform(

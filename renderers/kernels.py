@@ -424,12 +424,12 @@ def shade_fwd(
     has_tex: wp.array(dtype=wp.int32),
     light: wp.array(dtype=wp.vec3),
     shading: wp.array(dtype=wp.vec2),
-    background: wp.array4d(dtype=float),
+    background: wp.array3d(dtype=wp.vec3),
     num_crops: int,
     num_objects: int,
     bg_per_crop: int,
     chunk: int,
-    out: wp.array4d(dtype=float),
+    out: wp.array3d(dtype=wp.vec3),
     depth: wp.array3d(dtype=float),
 ):
     """Interpolate + texture + Lambertian shading in one pass (see ``shade.py``).
@@ -455,8 +455,7 @@ def shade_fwd(
         t = tri_id[b, y, x]
         if t < 0 or row < 0:
             bg_x = wp.min(x, bg_wmax)
-            for c in range(3):
-                out[b, y, x, c] = background[bg_b, bg_y, bg_x, c]
+            out[b, y, x] = background[bg_b, bg_y, bg_x]
             depth[b, y, x] = 0.0
             continue
         fi = faces[row, t]
@@ -468,9 +467,7 @@ def shade_fwd(
         inv_len = 1.0 / wp.sqrt(wp.max(wp.dot(n, n), 1.0e-24))
         lambert = wp.max(wp.dot(n, l_obj) * inv_len, 0.0)
         rgb = albedo * (ambient + diffuse * lambert)
-        out[b, y, x, 0] = rgb[0]
-        out[b, y, x, 1] = rgb[1]
-        out[b, y, x, 2] = rgb[2]
+        out[b, y, x] = rgb
         depth[b, y, x] = d
 
 
@@ -488,7 +485,7 @@ def shade_bwd(
     has_tex: wp.array(dtype=wp.int32),
     light: wp.array(dtype=wp.vec3),
     shading: wp.array(dtype=wp.vec2),
-    g_out: wp.array4d(dtype=float),
+    g_out: wp.array3d(dtype=wp.vec3),
     g_depth: wp.array3d(dtype=float),
     num_crops: int,
     num_objects: int,
@@ -519,7 +516,7 @@ def shade_bwd(
         inv_len = 1.0 / wp.sqrt(wp.max(wp.dot(n, n), 1.0e-24))
         cos_nl = wp.dot(n, l_obj) * inv_len
         lambert = wp.max(cos_nl, 0.0)
-        g_rgb = wp.vec3(g_out[b, y, x, 0], g_out[b, y, x, 1], g_out[b, y, x, 2])
+        g_rgb = g_out[b, y, x]
         g_albedo = g_rgb * (ambient + diffuse * lambert)
         g_n = wp.vec3(0.0, 0.0, 0.0)
         if cos_nl > 0.0:
@@ -651,6 +648,14 @@ def analyse_pair(
     return hit, 0, t, ia, ib
 
 
+@wp.func
+def shares_vertex(a: wp.vec3i, b: wp.vec3i) -> bool:
+    for k in range(3):
+        if a[k] == b[0] or a[k] == b[1] or a[k] == b[2]:
+            return True
+    return False
+
+
 @wp.kernel
 def silhouette_pairs(
     tri_id: wp.array3d(dtype=wp.int32),
@@ -687,10 +692,8 @@ def silhouette_pairs(
             tq = tri_id[b, oy, ox]
             if tp == tq or row < 0:
                 continue
-            if tp >= 0 and tq >= 0:
-                n = neighbors[row, tp]
-                if n[0] == tq or n[1] == tq or n[2] == tq:
-                    continue
+            if tp >= 0 and tq >= 0 and shares_vertex(faces[row, tp], faces[row, tq]):
+                continue
             hit, front_p, t, ia, ib = analyse_pair(
                 tri_id, zbuf, verts, faces, neighbors, opposite, row, b, y, x, oy, ox
             )
@@ -771,24 +774,22 @@ def any_pair(pair_t: wp.array4d(dtype=float), b: int, y: int, x: int) -> bool:
 
 @wp.kernel
 def antialias_fwd(
-    color: wp.array4d(dtype=float),
+    color: wp.array3d(dtype=wp.vec3),
     cov: wp.array3d(dtype=float),
     pair_t: wp.array4d(dtype=float),
     pair_edge: wp.array4d(dtype=wp.vec3i),
     chunk: int,
-    out_color: wp.array4d(dtype=float),
+    out_color: wp.array3d(dtype=wp.vec3),
     out_cov: wp.array3d(dtype=float),
 ):
     """out = in + sum_d w_d (in_neighbour_d - in) for the colour channels and the coverage
     (gather form; see ``antialias.py``). Launch (B, H, ceil(W / chunk))."""
     b, y, cx = wp.tid()
-    num_c = color.shape[3]
     height = color.shape[1]
     width = color.shape[2]
     x_end = wp.min(width, (cx + 1) * chunk)
     for x in range(cx * chunk, x_end):
-        for c in range(num_c):
-            out_color[b, y, x, c] = color[b, y, x, c]
+        out_color[b, y, x] = color[b, y, x]
         out_cov[b, y, x] = cov[b, y, x]
         if not any_pair(pair_t, b, y, x):
             continue
@@ -797,10 +798,7 @@ def antialias_fwd(
         for d in range(4):
             if w[d] > 0.0:
                 ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
-                for c in range(num_c):
-                    out_color[b, y, x, c] = out_color[b, y, x, c] + w[d] * (
-                        color[b, oy, ox, c] - color[b, y, x, c]
-                    )
+                out_color[b, y, x] = out_color[b, y, x] + w[d] * (color[b, oy, ox] - color[b, y, x])
                 out_cov[b, y, x] = out_cov[b, y, x] + w[d] * (cov[b, oy, ox] - cov[b, y, x])
 
 
@@ -820,29 +818,27 @@ def crossing_grad(a: wp.vec2, bb: wp.vec2, pf: wp.vec2, po: wp.vec2, gt: float):
 
 @wp.kernel
 def antialias_bwd(
-    color: wp.array4d(dtype=float),
+    color: wp.array3d(dtype=wp.vec3),
     cov: wp.array3d(dtype=float),
     pair_t: wp.array4d(dtype=float),
     pair_edge: wp.array4d(dtype=wp.vec3i),
     verts: wp.array2d(dtype=wp.vec3),
-    g_out_color: wp.array4d(dtype=float),
+    g_out_color: wp.array3d(dtype=wp.vec3),
     g_out_cov: wp.array3d(dtype=float),
     chunk: int,
     g_verts: wp.array2d(dtype=wp.vec3),
-    g_color: wp.array4d(dtype=float),
+    g_color: wp.array3d(dtype=wp.vec3),
     g_cov: wp.array3d(dtype=float),
 ):
     """Adjoint of antialias_fwd. g_color / g_cov in gather form (this pixel as receiver, and
     as donor to each neighbour that receives from it); each pair's crossing gradient goes to
     g_verts (starts at 0) once, from its receiver."""
     b, y, cx = wp.tid()
-    num_c = color.shape[3]
     height = color.shape[1]
     width = color.shape[2]
     x_end = wp.min(width, (cx + 1) * chunk)
     for x in range(cx * chunk, x_end):
-        for c in range(num_c):
-            g_color[b, y, x, c] = g_out_color[b, y, x, c]
+        g_color[b, y, x] = g_out_color[b, y, x]
         g_cov[b, y, x] = g_out_cov[b, y, x]
         if not any_pair(pair_t, b, y, x):
             continue
@@ -858,8 +854,7 @@ def antialias_bwd(
             if recv_r[back] == 0.0:
                 continue
             w_r, m_r, s_r, n_r = blend_weights(alpha_r)
-            for c in range(num_c):
-                g_color[b, y, x, c] = g_color[b, y, x, c] + w_r[back] * g_out_color[b, oy, ox, c]
+            g_color[b, y, x] = g_color[b, y, x] + w_r[back] * g_out_color[b, oy, ox]
             g_cov[b, y, x] = g_cov[b, y, x] + w_r[back] * g_out_cov[b, oy, ox]
         # as receiver
         alpha, recv = receiver_alphas(pair_t, pair_edge, b, y, x)
@@ -870,10 +865,8 @@ def antialias_bwd(
         for d in range(4):
             if recv[d] != 0.0:
                 ok, oy, ox, py, px, slot = pair_of(d, y, x, height, width)
-                gw = float(0.0)
-                for c in range(num_c):
-                    gw += g_out_color[b, y, x, c] * (color[b, oy, ox, c] - color[b, y, x, c])
-                    g_color[b, y, x, c] = g_color[b, y, x, c] - w[d] * g_out_color[b, y, x, c]
+                gw = wp.dot(g_out_color[b, y, x], color[b, oy, ox] - color[b, y, x])
+                g_color[b, y, x] = g_color[b, y, x] - w[d] * g_out_color[b, y, x]
                 gw += g_out_cov[b, y, x] * (cov[b, oy, ox] - cov[b, y, x])
                 g_cov[b, y, x] = g_cov[b, y, x] - w[d] * g_out_cov[b, y, x]
                 g_w[d] = gw
