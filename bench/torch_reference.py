@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 import platform
 import sys
 import time
@@ -662,11 +663,16 @@ def make_frame(
     mode: str,
     iterations: int,
     detections: int,
+    max_detections: int,
     dtype: torch.dtype,
     render: torch.Tensor,
     units: dict,
 ) -> Callable:
-    """The timed function images, K -> (R, t); compiled units are cached in `units`."""
+    """The timed function images, K -> (R, t); compiled units are cached in `units`.
+
+    The detect stage always decodes `max_detections` (the decode's cost is the NMS over all
+    candidates, not D), so its compiled graph depends on the batch only.
+    """
     opts = MODES[mode]
     if opts is None:
         detect, step = model.detect, model.refine_step
@@ -685,7 +691,8 @@ def make_frame(
         if cudagraphs:
             torch.compiler.cudagraph_mark_step_begin()
         with torch.no_grad(), torch.autocast(device_type, dtype, enabled=dtype != torch.float32):
-            R, t, cls = detect(images, K, detections)
+            R, t, cls = detect(images, K, max_detections)
+            R, t, cls = R[:, :detections], t[:, :detections], cls[:, :detections]
             for _ in range(iterations):
                 R, t = step(images, K, R, t, cls, render)
                 if cudagraphs:  # outputs of a replay are overwritten by the next one
@@ -770,54 +777,56 @@ def run(args, device: torch.device, out_rows: list[dict] | None = None) -> list[
     except ImportError:
         pass
     g = torch.Generator().manual_seed(0)
-    for mode in args.modes:
-        _configure_mode(mode)
-        units: dict = {}
-        for dtype_name in args.dtypes:
-            model = models[dtype_name]
-            units = {}  # compiled units belong to one model copy
-            for detections in args.detections:
-                for iterations in args.iterations:
-                    if iterations == 0 and detections != args.detections[0]:
-                        continue  # PPN alone does not depend on the number of detections
-                    for batch in args.batches:
-                        images = torch.rand(batch, 3, args.height, args.width_px, generator=g)
-                        images = images.to(device).contiguous(memory_format=memory_format)
-                        K = torch.from_numpy(K_LINEMOD).to(device).expand(batch, 3, 3).contiguous()
-                        render = fixed_render(batch * detections, args.crop, device)
-                        render = render.contiguous(memory_format=memory_format)
-                        frame = make_frame(
-                            model, mode, iterations, detections, DTYPES[dtype_name], render, units
-                        )
-                        key = (iterations, detections if iterations else 0, batch)
-                        try:
-                            if key not in flops_cache and mode == "eager":
-                                flops_cache[key] = count_flops(frame, (images, K))
-                            r = time_frame(frame, (images, K), device, args.warmup, args.repeats)
-                        except Exception as e:  # e.g. out of memory, compile failure: record it
-                            msg = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
-                            print(f"  failed: {mode} {dtype_name} D={detections} "
-                                  f"T={iterations} B={batch}: {msg}", flush=True)  # fmt: skip
-                            if device.type == "cuda":
-                                torch.cuda.empty_cache()
-                            continue
-                        flops = flops_cache.get(key)
-                        row = {
-                            "case": "PPN" if iterations == 0 else f"full T={iterations}",
-                            "iterations": iterations,
-                            "detections": detections if iterations else 0,
-                            "batch": batch,
-                            "dtype": dtype_name,
-                            "mode": mode,
-                            **r,
-                            "ms_per_frame": 1e3 * r["median_s"] / batch,
-                            "fps": batch / r["median_s"],
-                            "gflops_per_frame": flops / batch / 1e9 if flops else None,
-                        }
-                        rows.append(row)
-                        print(format_row(row), flush=True)
-                        if args.out:
-                            save(args, device, rows)
+    units: dict[tuple[str, str], dict] = {}  # compiled units per (mode, model copy)
+    d_max = max(args.detections)
+    cases = [(0, args.detections[0])] if 0 in args.iterations else []
+    cases += [(t, d) for d in args.detections for t in args.iterations if t > 0]
+    for dtype_name in args.dtypes:
+        model = models[dtype_name]
+        for iterations, detections in cases:
+            for batch in args.batches:
+                images = torch.rand(batch, 3, args.height, args.width_px, generator=g)
+                images = images.to(device).contiguous(memory_format=memory_format)
+                K = torch.from_numpy(K_LINEMOD).to(device).expand(batch, 3, 3).contiguous()
+                render = fixed_render(batch * detections, args.crop, device)
+                render = render.contiguous(memory_format=memory_format)
+                key = (iterations, detections if iterations else 0, batch)
+                for mode in args.modes:  # eager and compiled back to back
+                    _configure_mode(mode)
+                    unit_cache = units.setdefault((mode, dtype_name), {})
+                    dt = DTYPES[dtype_name]
+                    frame = make_frame(
+                        model, mode, iterations, detections, d_max, dt, render, unit_cache
+                    )
+                    try:
+                        if key not in flops_cache and mode == "eager":
+                            flops_cache[key] = count_flops(frame, (images, K))
+                        r = time_frame(frame, (images, K), device, args.warmup, args.repeats)
+                    except Exception as e:  # e.g. out of memory, compile failure: record it
+                        msg = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+                        case = f"{mode} {dtype_name} D={detections} T={iterations} B={batch}"
+                        print(f"  failed: {case}: {msg}", flush=True)
+                        if device.type == "cuda":
+                            torch.cuda.empty_cache()
+                        continue
+                    flops = flops_cache.get(key)
+                    row = {
+                        "case": "PPN" if iterations == 0 else f"full T={iterations}",
+                        "iterations": iterations,
+                        "detections": detections if iterations else 0,
+                        "batch": batch,
+                        "dtype": dtype_name,
+                        "mode": mode,
+                        **r,
+                        "ms_per_frame": 1e3 * r["median_s"] / batch,
+                        "fps": batch / r["median_s"],
+                        "gflops_per_frame": flops / batch / 1e9 if flops else None,
+                    }
+                    rows.append(row)
+                    print(format_row(row), flush=True)
+                    if args.out:
+                        save(args, device, rows)
+                del images, render
     _configure_mode("eager")
     return rows
 
@@ -862,6 +871,12 @@ def metadata(args, device: torch.device) -> dict:
     }
     if device.type == "cuda":
         meta["cudnn"] = torch.backends.cudnn.version()
+        meta["tf32"] = {
+            "cudnn_conv": torch.backends.cudnn.allow_tf32,
+            "matmul": torch.backends.cuda.matmul.allow_tf32,
+        }
+    else:
+        meta["load_average_1_5_15"] = list(os.getloadavg())
     return meta
 
 
@@ -946,6 +961,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument(
+        "--tf32",
+        choices=["default", "on", "off"],
+        default="default",
+        help="float32 convs / matmuls on GPU (torch default: TF32 in convs only)",
+    )
     parser.add_argument("--out", default=None, help="JSON (default bench/results/torch_<dev>.json)")
     parser.add_argument("--merge", action="store_true", help="keep rows of --out not re-measured")
     parser.add_argument("--compare", default=None, help="bench/fps.py JSON of the same device")
@@ -970,8 +991,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         args.out = f"bench/results/torch_{'gpu' if gpu else 'cpu'}.json"
     if gpu:
         torch.backends.cudnn.benchmark = True
-        torch.backends.cuda.matmul.allow_tf32 = False  # float32 means float32, as in jaxpose
-        torch.backends.cudnn.allow_tf32 = False
+        if args.tf32 != "default":  # torch's default: TF32 in cuDNN convs, not in matmuls
+            torch.backends.cuda.matmul.allow_tf32 = args.tf32 == "on"
+            torch.backends.cudnn.allow_tf32 = args.tf32 == "on"
 
     if args.compare_only:
         rows = json.loads(Path(args.out).read_text())["rows"]
