@@ -22,9 +22,9 @@ def _key(seed=0):
     return jax.random.key(seed, impl="rbg")
 
 
-def _crops(seed=0):
+def _crops(seed=0, batch=B):
     rng = np.random.default_rng(seed)
-    render = rng.uniform(size=(B, H, W, 3)).astype(np.float32)
+    render = rng.uniform(size=(batch, H, W, 3)).astype(np.float32)
     image = np.clip(render + rng.normal(0, 0.1, size=render.shape), 0, 1).astype(np.float32)
     return jnp.asarray(render), jnp.asarray(image)
 
@@ -161,7 +161,7 @@ def test_gradients_reach_every_submodule(model_and_vars):
 def test_bfloat16_compute_close_to_float32(model_and_vars):
     model, variables, apply = model_and_vars
     variables = _randomize_heads(variables, seed=7)
-    render, image = _crops(8)
+    render, image = _crops(8, batch=8)
     out32 = apply(variables, render, image)
     model16 = model.clone(dtype=jnp.bfloat16)
     out16 = jax.jit(model16.apply)(variables, render, image)
@@ -170,8 +170,10 @@ def test_bfloat16_compute_close_to_float32(model_and_vars):
         assert out16[k].dtype == jnp.float32, k
         scale = np.abs(a).max()
         assert scale > 0, k
-        # measured at this size: mean error 0.4 % (flow) to 3.5 % (dt_z), max 7 % (attention)
+        rel_rms = np.sqrt(np.mean((a - b) ** 2) / np.mean(a**2))
+        # measured (8 crops, random heads): relative RMS error 0.4 % (flow) to 5.3 % (dc_px),
+        # max error 0.5 % (flow) to 11.5 % (attention) of the largest value
         assert np.abs(a - b).max() <= 0.15 * scale, (k, np.abs(a - b).max(), scale)
-        assert np.abs(a - b).mean() <= 0.06 * np.abs(a).mean(), k
+        assert rel_rms <= 0.08, (k, rel_rms)
     # the pose residuals differ from identity, so the comparison above is not trivial
     assert np.abs(np.asarray(out32["dq"]) - np.array([1.0, 0, 0, 0])).max() > 1e-3
