@@ -323,7 +323,34 @@ class CheckpointIO:
         self.manager.wait_until_finished()
 
     def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict[str, Any]]:
+        """The checkpoint of `step` in the structure and shapes of `like` (arrays or
+        ShapeDtypeStructs). Errors name the step folder: FileNotFoundError for a step that is
+        not there (listing those that are), ValueError for a checkpoint of another config
+        (listing every path whose shape or presence differs) or one holding non-finite values,
+        RuntimeError for corrupt or incomplete files."""
+        folder = Path(self.manager.directory) / str(step)
+        steps = sorted(self.manager.all_steps())
+        if step not in steps:
+            raise FileNotFoundError(
+                f"no checkpoint step {step} in {self.manager.directory} (steps: {steps or 'none'})"
+            )
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        try:
+            stored = ocp.PyTreeCheckpointHandler().metadata(folder / "state").tree
+        except Exception as e:  # orbax raises many types; name the checkpoint and the cause
+            raise RuntimeError(
+                f"cannot restore checkpoint {folder}: corrupt or incomplete files "
+                f"({_short_cause(e)})"
+            ) from e
+        problems = _tree_mismatch(stored, abstract)
+        if problems:  # the optimiser state mirrors the parameters: list the variables first
+            shown = [p for p in problems if p.startswith("variables/")] or problems
+            raise ValueError(
+                f"checkpoint {folder} does not match the config (another model width, variant, "
+                f"dtype or object count?); {len(shown)} mismatching paths:\n  "
+                + "\n  ".join(shown[:20])
+                + ("\n  ..." if len(shown) > 20 else "")
+            )
         try:
             restored = self.manager.restore(
                 step,
@@ -331,15 +358,55 @@ class CheckpointIO:
                     state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
                 ),
             )
-        except Exception as e:  # orbax raises many types; name the checkpoint and the cause
+        except Exception as e:
             raise RuntimeError(
-                f"cannot restore checkpoint step {step} from {self.manager.directory}: {e}"
+                f"cannot restore checkpoint {folder}: corrupt or incomplete files "
+                f"({_short_cause(e)})"
             ) from e
+        bad = [
+            _path_str(p)
+            for p, x in jax.tree_util.tree_flatten_with_path(restored.state)[0]
+            if jnp.issubdtype(x.dtype, jnp.floating) and not np.isfinite(np.asarray(x)).all()
+        ]
+        if bad:
+            raise ValueError(f"checkpoint {folder} holds non-finite values at: {', '.join(bad)}")
         return restored.state, restored.meta
+
+
+def _path_str(path: tuple) -> str:
+    """A pytree key path as `variables/ppn/params/...` (dict keys, attributes, indices)."""
+    names = (getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))) for k in path)
+    return "/".join(str(n) for n in names)
+
+
+def _tree_mismatch(stored: Any, abstract: Any) -> list[str]:
+    """Paths whose presence, shape or dtype differ between checkpoint metadata and a tree."""
+    have = {_path_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(stored)[0]}
+    want = {_path_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    out = [f"{k}: config {tuple(v.shape)}, not in the checkpoint" for k, v in want.items()
+           if k not in have]  # fmt: skip
+    out += [f"{k}: checkpoint {tuple(v.shape)}, not in the config" for k, v in have.items()
+            if k not in want]  # fmt: skip
+    for k in want.keys() & have.keys():
+        a, b = have[k], want[k]
+        if tuple(a.shape) != tuple(b.shape) or np.dtype(a.dtype) != np.dtype(b.dtype):
+            out.append(
+                f"{k}: checkpoint {tuple(a.shape)} {np.dtype(a.dtype)}, "
+                f"config {tuple(b.shape)} {np.dtype(b.dtype)}"
+            )
+    return sorted(out)
+
+
+def _short_cause(e: Exception) -> str:
+    """The first line of an orbax / tensorstore error, without its long spec dump."""
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    return text.split(" [tensorstore_spec=")[0][:300]
 
 
 def check_workdir(workdir: Path) -> None:
     """Fail before training if the workdir cannot be written (permissions, full disk)."""
+    if workdir.exists() and not workdir.is_dir():
+        raise SystemExit(f"workdir {workdir} is a file, not a folder: choose another --workdir")
     try:
         workdir.mkdir(parents=True, exist_ok=True)
         probe = workdir / ".write_probe"
@@ -576,6 +643,8 @@ def load_trained(
         cfg = from_dict(json.loads(cfg_path.read_text()))
     except (json.JSONDecodeError, ConfigError) as e:
         raise ValueError(f"{cfg_path}: not a valid jaxpose config: {e}") from e
+    if not (workdir / "checkpoints").is_dir():
+        raise FileNotFoundError(f"{workdir / 'checkpoints'} missing: {workdir} holds no checkpoint")
     ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
     step = ckpt.latest_step() if step is None else step
     if step is None:
