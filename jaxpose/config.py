@@ -11,8 +11,11 @@ the wrong type are errors that name the key.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import fractions
 import importlib.util
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -144,7 +147,17 @@ class ConfigError(ValueError):
     """A config key or value is wrong; the message names the key."""
 
 
-def override(cfg: Any, **changes: Any) -> Any:
+def _unknown(key: str, known: list[str], also: list[str] | None = None) -> ConfigError:
+    """The error for an unknown key, with the closest known one (or one of `also`, full keys
+    elsewhere in the config) as a suggestion."""
+    section, _, name = key.rpartition(".")
+    close = [f"{section}.{c}" if section else c for c in difflib.get_close_matches(name, known, 1)]
+    close = close or [k for k in also or [] if k.rpartition(".")[2] == name][:1]
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return ConfigError(f"unknown config key {key!r} ({hint}known here: {', '.join(sorted(known))})")
+
+
+def override(cfg: Any, _prefix: str = "", **changes: Any) -> Any:
     """`dataclasses.replace` with nested keys: `override(cfg, **{"train.steps": 10})`."""
     nested: dict[str, dict[str, Any]] = {}
     flat: dict[str, Any] = {}
@@ -154,12 +167,14 @@ def override(cfg: Any, **changes: Any) -> Any:
             nested.setdefault(head, {})[rest] = value
         else:
             flat[head] = value
-    names = {f.name for f in dataclasses.fields(cfg)}
+    names = [f.name for f in dataclasses.fields(cfg)]
     for head in list(nested) + list(flat):
         if head not in names:
-            raise ConfigError(f"unknown config key {head!r} in {type(cfg).__name__}")
+            raise _unknown(_prefix + head, names)
     for head, sub in nested.items():
-        flat[head] = override(getattr(cfg, head), **sub)
+        if not dataclasses.is_dataclass(getattr(cfg, head)):
+            raise ConfigError(f"{_prefix + head} is not a section, set it as {_prefix + head}=...")
+        flat[head] = override(getattr(cfg, head), _prefix=f"{_prefix}{head}.", **sub)
     return dataclasses.replace(cfg, **flat)
 
 
@@ -177,10 +192,11 @@ def _coerce(key: str, text: str, tp: Any) -> Any:
         except ValueError:
             raise ConfigError(f"{key}: expected an integer, got {text!r}") from None
     if tp is float:
-        try:
-            return float(text)
-        except ValueError:
+        try:  # fractions too: model.ppn_width=1/16
+            value = float(fractions.Fraction(text.strip())) if "/" in text else float(text)
+        except (ValueError, ZeroDivisionError):
             raise ConfigError(f"{key}: expected a number, got {text!r}") from None
+        return value
     if tp is str:
         return text
     if origin in (tuple, list):
@@ -204,8 +220,10 @@ def _field_type(cfg: Any, path: list[str], key: str) -> Any:
             raise ConfigError(f"unknown config key {key!r}")
         hints = typing.get_type_hints(type(obj))
         if part not in hints:
-            known = ", ".join(sorted(hints))
-            raise ConfigError(f"unknown config key {key!r} (known here: {known})")
+            nested = [f"{s.name}.{f.name}" for s in dataclasses.fields(obj)
+                      if dataclasses.is_dataclass(getattr(obj, s.name))
+                      for f in dataclasses.fields(getattr(obj, s.name))]  # fmt: skip
+            raise _unknown(key, list(hints), nested if i == 0 else [])
         if i == len(path) - 1:
             return hints[part]
         obj = getattr(obj, part)
@@ -232,6 +250,8 @@ def validate(cfg: Config) -> Config:
             )
             if not ok:
                 raise ConfigError(f"{key}: expected {tp.__name__}, got {value!r}")
+            if tp is float and math.isnan(value):
+                raise ConfigError(f"{key}: expected a number, got nan")
             if key in _CHOICES and value not in _CHOICES[key]:
                 raise ConfigError(f"{key}: must be one of {_CHOICES[key]}, got {value!r}")
 
@@ -287,13 +307,19 @@ def load_config(name: str, overrides: list[str] | None = None) -> Config:
     spec = importlib.util.spec_from_file_location(f"jaxpose_config_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     assert spec.loader is not None
-    spec.loader.exec_module(module)
-    if not hasattr(module, "get_config"):
-        raise ConfigError(f"{path}: defines no get_config()")
-    cfg = module.get_config()
-    if not isinstance(cfg, Config):
-        raise ConfigError(f"{path}: get_config() must return jaxpose.config.Config")
-    return apply_overrides(validate(cfg), overrides or [])
+    try:
+        spec.loader.exec_module(module)
+        if not hasattr(module, "get_config"):
+            raise ConfigError("defines no get_config()")
+        cfg = module.get_config()
+        if not isinstance(cfg, Config):
+            raise ConfigError("get_config() must return jaxpose.config.Config")
+        validate(cfg)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    except Exception as e:  # a broken config file: name it (the cause stays chained)
+        raise ConfigError(f"{path}: cannot load the config ({type(e).__name__}: {e})") from e
+    return apply_overrides(cfg, overrides or [])
 
 
 def to_dict(cfg: Config) -> dict[str, Any]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from collections.abc import Sequence
 
 import flax.struct
@@ -23,6 +24,8 @@ import trimesh
 DEFAULT_COLOR = 0.8  # grey for meshes without colour information
 
 _UNIT_SCALE = {"m": 1.0, "mm": 1e-3}
+# Plausible object sizes (bounding-box diagonal): outside, the units were probably wrong.
+PLAUSIBLE_SIZE_M = (0.005, 5.0)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -135,8 +138,10 @@ def mesh_from_trimesh(tm: trimesh.Trimesh, units: str = "m", path: str | None = 
     normals = np.asarray(tm.vertex_normals, np.float64)
     norm = np.linalg.norm(normals, axis=1, keepdims=True)
     normals = np.where(norm > 1e-12, normals / np.maximum(norm, 1e-12), [0.0, 0.0, 1.0])
+    vertices = np.asarray(tm.vertices, np.float64) * _UNIT_SCALE[units]
+    check_scale(vertices, name, units)
     return Mesh(
-        vertices=np.asarray(tm.vertices, np.float64) * _UNIT_SCALE[units],
+        vertices=vertices,
         faces=np.asarray(tm.faces),
         vertex_colors=colors,
         vertex_normals=normals,
@@ -144,6 +149,30 @@ def mesh_from_trimesh(tm: trimesh.Trimesh, units: str = "m", path: str | None = 
         texture=texture,
         path=path,
     )
+
+
+def check_scale(vertices_m: np.ndarray, name: str = "<mesh>", units: str = "m") -> float:
+    """Warn (UserWarning) if an object's bounding-box diagonal, in metres after conversion from
+    `units`, lies outside PLAUSIBLE_SIZE_M: a mesh in mm read as metres is 1000x too big, one
+    in metres read as mm 1000x too small. Returns the diagonal in metres."""
+    v = np.asarray(vertices_m, np.float64)
+    size = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) if len(v) else 0.0
+    lo, hi = PLAUSIBLE_SIZE_M
+    if size > hi:
+        hint = "millimetres read as metres? pass units='mm'" if units == "m" else "wrong units?"
+        warnings.warn(
+            f"{name}: object is {size:.4g} m across (> {hi} m) with units={units!r}: {hint}",
+            UserWarning,
+            stacklevel=3,
+        )
+    elif 0 < size < lo:
+        hint = "metres read as millimetres? pass units='m'" if units == "mm" else "wrong units?"
+        warnings.warn(
+            f"{name}: object is {size:.4g} m across (< {lo} m) with units={units!r}: {hint}",
+            UserWarning,
+            stacklevel=3,
+        )
+    return size
 
 
 def load_mesh(path: str | os.PathLike, units: str = "mm") -> Mesh:
@@ -154,13 +183,18 @@ def load_mesh(path: str | os.PathLike, units: str = "mm") -> Mesh:
       units: units of the file, "mm" (default, BOP) or "m".
     Raises:
       FileNotFoundError: the file does not exist.
-      ValueError: unreadable file, no triangles, or bad units; the message names the file.
+      ValueError: empty or unreadable file, no triangles, or bad units; the message names the
+        file. A UserWarning (`check_scale`) flags an implausible object size (wrong units).
     """
     path = os.fspath(path)
     if units not in _UNIT_SCALE:
         raise ValueError(f"load_mesh({path!r}): units must be 'mm' or 'm', got {units!r}")
+    if os.path.isdir(path):
+        raise ValueError(f"{path}: is a folder, not a mesh file")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"mesh file not found: {path}")
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"{path}: mesh file is empty (0 bytes)")
     try:
         tm = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # trimesh raises many types for corrupt files
