@@ -11,6 +11,10 @@ Compile time is reported apart; steady state is the median of `--repeats` timed 
 `--warmup` calls (spread: 10th / 90th percentile). FLOPs per frame come from XLA's cost
 analysis of the compiled function. Weights are random (speed does not depend on them).
 Prints a table and writes JSON to bench/results/fps_<device>.json.
+
+`--stages` adds a breakdown of one refinement iteration (for the first dtype, each batch and
+detection count): the render of all crops, the real crops, MARN on all crop pairs, each timed
+alone, so the cost of a full-model frame can be attributed (see bench/NOTES.md).
 """
 
 from __future__ import annotations
@@ -133,6 +137,82 @@ def run(args) -> list[dict]:
     return rows
 
 
+def stage_rows(args, objects, dtype: str) -> list[dict]:
+    """Time the stages of one refinement iteration alone: render, real crop, MARN."""
+    from jaxpose import crops
+    from jaxpose.pipeline import _apply
+    from renderers import render
+
+    rows = []
+    key = jax.random.PRNGKey(1)
+    for detections in args.detections:
+        cfg = override(
+            Config(),
+            **{
+                "model.dtype": dtype,
+                "model.ppn_width": args.width,
+                "model.marn_width": args.width,
+                "pipeline.max_detections": detections,
+            },
+        )
+        model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+        marn_vars = model.init(key)["marn"]
+        size = cfg.pipeline.crop_size
+        for batch in args.batches:
+            n = batch * detections
+            images = jax.random.uniform(key, (batch, HEIGHT, WIDTH, 3), jnp.float32)
+            K = jnp.broadcast_to(jnp.asarray(K_LINEMOD), (batch, 3, 3))
+            idx = jnp.arange(n, dtype=jnp.int32) % objects.num_classes
+            R = jnp.broadcast_to(jnp.eye(3), (n, 3, 3))
+            t = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.8]), (n, 3))
+            K_crop = jnp.broadcast_to(jnp.asarray(K_LINEMOD), (n, 3, 3))
+            meshes = objects.meshes
+            bmin = meshes.bbox_min[idx].reshape(batch, detections, 3)
+            bmax = meshes.bbox_max[idx].reshape(batch, detections, 3)
+            Rb, tb = R.reshape(batch, detections, 3, 3), t.reshape(batch, detections, 3)
+            crop_a = jax.random.uniform(key, (n, size, size, 3), jnp.float32)
+
+            def f_render(R, t, K_crop, idx=idx):
+                return render(meshes, idx, R, t, K_crop, height=size, width=size).rgb
+
+            def f_crop(images, K, Rb, tb, bmin=bmin, bmax=bmax):
+                def per_slot(R_s, t_s, bmin_s, bmax_s):
+                    return crops.real_crop(
+                        images, K, R_s, t_s, bmin_s, bmax_s, (size, size), 10.0, 1.0
+                    )
+
+                return jax.vmap(per_slot, in_axes=1, out_axes=1)(Rb, tb, bmin, bmax)[0]
+
+            def f_marn(v, a, b, model=model):
+                return _apply(model.marn, v, a, b, train=False)[0]
+
+            cases = {
+                "render": (f_render, (R, t, K_crop)),
+                "real crop": (f_crop, (images, K, Rb, tb)),
+                "MARN": (f_marn, (marn_vars, crop_a, crop_a)),
+            }
+            for name, (fn, fargs) in cases.items():
+                try:
+                    r = time_case(fn, fargs, args.warmup, args.repeats)
+                except Exception as e:  # record and go on
+                    print(f"  failed: stage {name} D={detections} B={batch}: {e}")
+                    continue
+                row = {
+                    "case": f"stage {name}",
+                    "iterations": 1,
+                    "detections": detections,
+                    "batch": batch,
+                    "dtype": dtype,
+                    **r,
+                    "ms_per_frame": 1e3 * r["median_s"] / batch,
+                    "fps": batch / r["median_s"],
+                    "gflops_per_frame": (r["flops"] / batch / 1e9) if r["flops"] else None,
+                }
+                rows.append(row)
+                print(format_row(row), flush=True)
+    return rows
+
+
 def ppn_only(model, variables, objects, images, K):
     from jaxpose import decode
     from jaxpose.pipeline import prepare_ppn_input
@@ -150,14 +230,14 @@ def ppn_only(model, variables, objects, images, K):
     )
 
 
-HEADER = f"{'case':<12} {'D':>2} {'B':>4} {'dtype':<9} {'ms/frame':>9} {'fps':>9} {'p10-p90 ms/frame':>18} {'compile s':>9} {'GFLOP/f':>8}"
+HEADER = f"{'case':<17} {'D':>2} {'B':>4} {'dtype':<9} {'ms/frame':>9} {'fps':>9} {'p10-p90 ms/frame':>18} {'compile s':>9} {'GFLOP/f':>8}"
 
 
 def format_row(r: dict) -> str:
     spread = f"{1e3 * r['p10_s'] / r['batch']:.2f}-{1e3 * r['p90_s'] / r['batch']:.2f}"
     gf = f"{r['gflops_per_frame']:.1f}" if r["gflops_per_frame"] else "-"
     return (
-        f"{r['case']:<12} {r['detections']:>2} {r['batch']:>4} {r['dtype']:<9} {r['ms_per_frame']:>9.2f}"
+        f"{r['case']:<17} {r['detections']:>2} {r['batch']:>4} {r['dtype']:<9} {r['ms_per_frame']:>9.2f}"
         f" {r['fps']:>9.1f} {spread:>18} {r['compile_s']:>9.1f} {gf:>8}"
     )
 
@@ -190,6 +270,7 @@ def main(argv=None):
     parser.add_argument("--width", type=float, default=1.0, help="channel multiplier (1.0 = paper)")
     parser.add_argument("--warmup", type=int, default=5 if gpu else 1)
     parser.add_argument("--repeats", type=int, default=30 if gpu else 3)
+    parser.add_argument("--stages", action="store_true", help="also time render / crop / MARN")
     parser.add_argument(
         "--out", default=None, help="JSON path (default bench/results/fps_<backend>.json)"
     )
@@ -200,6 +281,9 @@ def main(argv=None):
     print(HEADER)
     rows = run(args)
     save(args, rows)
+    if args.stages:
+        rows += stage_rows(args, builtin_objects(num_points=1000), args.dtypes[0])
+        save(args, rows)
     print(f"wrote {args.out}")
 
 

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# The measurements of one GPU session (one H100 / H200), in calls that each end well inside
+# 10 minutes; results go to $OUT (default bench/results/gpu) as they are made, so a run that
+# is cut off keeps what it measured. jaxpose runs from source: PYTHONPATH holds the repo.
+#
+#   bash bench/gpu_session.sh fps     # renderer throughput, then bench/fps.py (+ stages)
+#   bash bench/gpu_session.sh train   # a few minutes of configs/synthetic, eval, an overlay
+#   bash bench/gpu_session.sh torch   # the PyTorch baseline of the same nets, vs fps JSON
+set -uo pipefail
+OUT=${OUT:-bench/results/gpu}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+export PYTHONPATH=${PYTHONPATH:-}:$PWD
+py=${PYTHON:-python3}
+
+case "${1:?fps | train | torch}" in
+fps)
+  nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv \
+    | tee "$OUT/gpu.txt"
+  timeout 100 $py bench/render.py --batches 8 64 --out "$OUT/render_gpu.json" 2>&1 \
+    | grep -v "^Module\|^   " | tee "$OUT/render_log.txt"
+  # the matrix of the issue: PPN alone and the full model (T = 2, 4; D = 1, 4), B = 1, 16
+  timeout 330 $py bench/fps.py --batches 1 16 --repeats 20 --warmup 3 --stages \
+    --out "$OUT/fps_gpu.json" 2>&1 | grep -v "^Module\|^   " | tee "$OUT/fps_log.txt"
+  # larger batches where throughput saturates
+  timeout 120 $py bench/fps.py --batches 64 --iterations 0 2 --detections 1 --repeats 10 \
+    --warmup 2 --out "$OUT/fps_gpu_b64.json" 2>&1 | grep -v "^Module\|^   " \
+    | tee -a "$OUT/fps_log.txt"
+  ;;
+train)
+  run=/tmp/jaxpose-run
+  rm -rf "$run"
+  # 8 x 25 training images (generated here, on the GPU), training stops after `time_limit_s`
+  # (compile included), then the final checkpoint and the evaluation on the held-out scenes
+  timeout 420 $py -m jaxpose.train --config configs/synthetic --workdir "$run" \
+    data.synthetic_scenes=8 data.num_workers=6 data.max_eval_images=40 \
+    train.time_limit_s=${TRAIN_SECONDS:-240} train.eval_every=0 train.checkpoint_every=100000 \
+    train.log_every=25 train.progress=false 2>&1 | grep -v "^Module\|^   " \
+    | tee "$OUT/train_log.txt"
+  cp "$run/metrics.jsonl" "$OUT/" 2>/dev/null
+  timeout 90 $py -m jaxpose.predict --checkpoint "$run" --sample 0 --iterations 2 \
+    --out "$OUT/overlay.png" --strip "$OUT/strip.png" --json "$OUT/pred.json" 2>&1 \
+    | grep -v "^Module\|^   " | tail -5
+  ;;
+torch)
+  # eager and torch.compile back to back, fp32 and bf16 autocast; fixed rendered crops
+  timeout 500 $py bench/torch_reference.py --batches 1 16 --iterations 0 2 4 --detections 1 4 \
+    --out "$OUT/torch_gpu.json" --compare bench/results/fps_gpu.json 2>&1 | tee "$OUT/torch_log.txt"
+  ;;
+esac
