@@ -365,8 +365,18 @@ def load_variables(directory: str | Path) -> tuple[Variables, dict[str, Any]]:
         raise FileNotFoundError(
             f"{directory}: not a jaxpose.convert output (needs variables/ and convert_info.json)"
         )
-    variables = ocp.StandardCheckpointer().restore(directory / "variables")
-    return variables, json.loads(info_path.read_text())
+    try:
+        info = json.loads(info_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConversionError(f"{info_path}: not valid JSON ({e})") from None
+    try:
+        variables = ocp.StandardCheckpointer().restore(directory / "variables")
+    except Exception as e:  # orbax / tensorstore raise many types; name the folder
+        cause = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
+        raise ConversionError(
+            f"{directory / 'variables'}: cannot read the variables ({cause})"
+        ) from e
+    return variables, info
 
 
 def graft(
@@ -444,7 +454,16 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="init seed of non-imported variables")
     args = p.parse_args(argv)
+    if (args.output / "variables").exists():
+        p.error(f"{args.output / 'variables'} exists; choose another output folder")
+    try:
+        _run(args)
+    except (FileNotFoundError, FileExistsError, ConversionError, ImportError) as e:
+        p.error(str(e))
 
+
+def _run(args: argparse.Namespace) -> Path:
+    """The CLI's work: read `args.input`, convert for `args.kind`, save to `args.output`."""
     info: dict[str, Any] = {"kind": args.kind, "source": str(args.input)}
     if args.kind == "darknet":
         module, fields, inputs = _module(args.kind, args)
@@ -475,6 +494,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"module fields {fields}; graft into {'/'.join(TARGETS[args.kind])}")
     if "note" in info:
         print("note:", info["note"])
+    return out
 
 
 if __name__ == "__main__":

@@ -136,7 +136,13 @@ def load_camera(path: str | Path, im_id: int | None = None) -> tuple[np.ndarray,
         )
     size = None
     if "height" in raw and "width" in raw:
-        size = (int(raw["height"]), int(raw["width"]))
+        h, w = raw["height"], raw["width"]
+        ok = lambda v: isinstance(v, int | float) and not isinstance(v, bool) and v > 0
+        if not (ok(h) and ok(w) and float(h).is_integer() and float(w).is_integer()):
+            raise ValueError(
+                f"camera file {path}: height and width must be positive integers, got {h!r}, {w!r}"
+            )
+        size = (int(h), int(w))
     return K, size
 
 
@@ -502,6 +508,13 @@ def _inputs(args) -> tuple[np.ndarray | None, np.ndarray | None, GroundTruth | N
         raise ValueError(f"--camera is needed for {path} (no BOP scene_camera.json next to it)")
     if size is not None and size != image.shape[:2]:
         raise ValueError(f"image {path} is {image.shape[:2]}, its camera file says {size} (h, w)")
+    h, w = image.shape[:2]
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        raise ValueError(
+            f"the camera's principal point ({cx:g}, {cy:g}) lies outside the {w} x {h} image "
+            f"{path}: a camera file for another image size?"
+        )
     gt = None
     if args.gt is not None:
         gt = load_ground_truth(args.gt, im_id)

@@ -206,6 +206,13 @@ def _key(d: Any, key: str, what: str) -> Any:
     return d[key]
 
 
+def _int_key(d: Any, key: str, what: str) -> int:
+    value = _key(d, key, what)
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise BopFormatError(f"{what}: {key} must be an integer, got {value!r}")
+    return value
+
+
 def parse_cam_K(value: Any, what: str) -> np.ndarray:
     """`cam_K` (9 floats, row-wise) -> K float32 (3, 3); checks focal lengths > 0."""
     K = _floats(value, 9, what).reshape(3, 3)
@@ -289,9 +296,9 @@ def load_models_info(
     return out
 
 
-def _read_image(path: Path, flags: int, where: str) -> np.ndarray:
+def _read_image(path: Path, flags: int, where: str, alt: str = "") -> np.ndarray:
     if not path.is_file():
-        raise FileNotFoundError(f"missing image {path}{where}")
+        raise FileNotFoundError(f"missing image {path}{alt}{where}")
     im = cv2.imread(str(path), flags)
     if im is None:
         raise BopFormatError(f"{path}: cannot decode image{where}")
@@ -380,7 +387,8 @@ class BopDataset:
 
         split_dir = resolve_inside(self.root, self.split, "split")
         if not split_dir.is_dir():
-            raise FileNotFoundError(f"split folder {split_dir} does not exist")
+            have = sorted(d.name for d in self.root.iterdir() if d.is_dir())
+            raise FileNotFoundError(f"split folder {split_dir} does not exist (folders: {have})")
         scene_dirs = sorted(p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
         if not scene_dirs:
             raise FileNotFoundError(f"split folder {split_dir} holds no scene folders (000000...)")
@@ -417,8 +425,8 @@ class BopDataset:
         out: dict[tuple[int, int], set[int]] = {}
         for k, rec in enumerate(raw):
             what = f"{path} entry {k}"
-            key = (int(_key(rec, "scene_id", what)), int(_key(rec, "im_id", what)))
-            out.setdefault(key, set()).add(int(_key(rec, "obj_id", what)))
+            key = (_int_key(rec, "scene_id", what), _int_key(rec, "im_id", what))
+            out.setdefault(key, set()).add(_int_key(rec, "obj_id", what))
         return out
 
     def _read_scene_gt(self, scene_id: int, path: Path) -> _Scene:
@@ -548,7 +556,7 @@ class BopDataset:
         rgb_path = rgb_dir / f"{im_id:06d}.png"
         if not rgb_path.is_file() and (rgb_dir / f"{im_id:06d}.jpg").is_file():
             rgb_path = rgb_dir / f"{im_id:06d}.jpg"
-        bgr = _read_image(rgb_path, cv2.IMREAD_COLOR, where)
+        bgr = _read_image(rgb_path, cv2.IMREAD_COLOR, where, alt=" (or .jpg)")
         rgb = np.ascontiguousarray(bgr[..., ::-1])
         masks = None
         if self.load_masks:
