@@ -343,8 +343,9 @@ class CheckpointIO:
                 f"({_short_cause(e)})"
             ) from e
         problems = _tree_mismatch(stored, abstract)
-        if problems:  # the optimiser state mirrors the parameters: list the variables first
+        if problems:  # the optimiser state mirrors the parameters: list kernels, params first
             shown = [p for p in problems if p.startswith("variables/")] or problems
+            shown.sort(key=lambda p: ("/kernel:" not in p, "/params/" not in p, p))
             raise ValueError(
                 f"checkpoint {folder} does not match the config (another model width, variant, "
                 f"dtype or object count?); {len(shown)} mismatching paths:\n  "

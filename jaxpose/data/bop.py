@@ -189,10 +189,13 @@ def _read_json(path: Path, where: str = "") -> Any:
 
 
 def _floats(value: Any, n: int, what: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, np.float64).reshape(-1)
+    try:  # no dtype here: numbers written as strings ("572.4") are malformed, not converted
+        a = np.asarray(value)
     except (TypeError, ValueError):
-        raise BopFormatError(f"{what}: expected {n} numbers, got {value!r}") from None
+        a = np.asarray(None)
+    if a.dtype.kind not in "iuf":
+        raise BopFormatError(f"{what}: expected {n} numbers, got {value!r}")
+    a = a.astype(np.float64).reshape(-1)
     if a.shape != (n,):
         raise BopFormatError(f"{what}: expected {n} numbers, got {a.size}: {value!r}")
     if not np.all(np.isfinite(a)):
@@ -446,11 +449,12 @@ class BopDataset:
         flat = [e for x in lists for e in x]
         try:  # fast path for well-formed files; the slow path below names the bad record
             objs = np.asarray([e["obj_id"] for e in flat], np.int64)
-            R9 = np.asarray([e["cam_R_m2c"] for e in flat], np.float64).reshape(len(flat), 9)
-            t3 = np.asarray([e["cam_t_m2c"] for e in flat], np.float64).reshape(len(flat), 3)
-            ok = bool(np.isfinite(R9).all() and np.isfinite(t3).all()) and all(
-                type(e["obj_id"]) is int for e in flat
-            )
+            R9 = np.asarray([e["cam_R_m2c"] for e in flat]).reshape(len(flat), 9)
+            t3 = np.asarray([e["cam_t_m2c"] for e in flat]).reshape(len(flat), 3)
+            ok = R9.dtype.kind in "iuf" and t3.dtype.kind in "iuf"  # strings are malformed
+            R9, t3 = R9.astype(np.float64), t3.astype(np.float64)
+            ok = ok and bool(np.isfinite(R9).all() and np.isfinite(t3).all())
+            ok = ok and all(type(e["obj_id"]) is int for e in flat)
         except (KeyError, TypeError, ValueError):
             ok = False
         if not ok:
