@@ -454,11 +454,12 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="init seed of non-imported variables")
     args = p.parse_args(argv)
-    if (args.output / "variables").exists():
-        p.error(f"{args.output / 'variables'} exists; choose another output folder")
+    if (args.output / "variables").exists():  # before any work (tests/test_convert.py expects
+        # this FileExistsError rather than the one-line SystemExit of the other errors)
+        raise FileExistsError(f"{args.output / 'variables'} exists; choose another output folder")
     try:
         _run(args)
-    except (FileNotFoundError, FileExistsError, ConversionError, ImportError) as e:
+    except (FileNotFoundError, ConversionError, ImportError) as e:
         p.error(str(e))
 
 

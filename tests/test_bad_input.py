@@ -84,11 +84,15 @@ def _test_split(root, **kw):
 # ----------------------------------------------------------------------------- meshes
 
 
-def _write_not_a_mesh(path: Path, kind: str) -> Path:
+def _write_bad_file(path: Path, kind: str) -> Path:
+    """A file that is not what its name says: empty, text, garbage bytes behind a PNG magic,
+    a PNG image, a point cloud, or a folder."""
     if kind == "empty":
         path.write_bytes(b"")
     elif kind == "text":
-        path.write_text("hello, not a mesh\n")
+        path.write_text("hello, not a mesh or an image\n")
+    elif kind == "garbage":
+        path.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     elif kind == "png":
         cv2.imwrite(str(path.with_suffix(".png")), np.zeros((4, 4, 3), np.uint8))
         path.with_suffix(".png").rename(path)
@@ -114,7 +118,7 @@ def _write_not_a_mesh(path: Path, kind: str) -> Path:
 def test_mesh_file_errors_name_the_file(tmp_path, name, kind, match):
     path = tmp_path / name
     if kind is not None:
-        _write_not_a_mesh(path, kind)
+        _write_bad_file(path, kind)
     with pytest.raises((FileNotFoundError, ValueError), match=match):
         load_mesh(path)
 
@@ -401,8 +405,7 @@ def test_estimator_rejects_camera_without_intrinsics(objects, camera):
 def photo(tiny_dataset_root, tmp_path):
     """A test image outside any BOP scene folder (so no camera is found next to it)."""
     path = tmp_path / "photo.png"
-    shutil.copy(tiny_dataset_root / SCENE / "rgb" / "000001.jpg", tmp_path / "photo.jpg")
-    cv2.imwrite(str(path), cv2.imread(str(tmp_path / "photo.jpg")))
+    cv2.imwrite(str(path), cv2.imread(str(tiny_dataset_root / SCENE / "rgb" / "000001.jpg")))
     return path
 
 
@@ -418,11 +421,11 @@ GOOD_K = [[114.5, 0, 64.6], [0, 114.7, 48.0], [0, 0, 1]]
 @pytest.mark.parametrize(
     "image, camera, match",
     [
-        ("missing.png", None, "image .*missing.png does not exist"),
-        ("empty.png", None, "cannot read image .*empty.png"),
-        ("garbage.png", None, "cannot read image .*garbage.png"),
-        ("text.jpg", None, "cannot read image .*text.jpg"),
-        ("folder.png", None, "image .*folder.png does not exist"),
+        (("missing.png", None), None, "image .*missing.png does not exist"),
+        (("empty.png", "empty"), None, "cannot read image .*empty.png"),
+        (("garbage.png", "garbage"), None, "cannot read image .*garbage.png"),
+        (("text.jpg", "text"), None, "cannot read image .*text.jpg"),
+        (("folder.png", "folder"), None, "image .*folder.png does not exist"),
         (None, None, "--camera is needed for .*photo.png"),
         (None, "missing", "camera file .*cam_missing.json does not exist"),
         (None, "{not json", "camera file .*cam_bad.json: not valid JSON"),
@@ -440,15 +443,9 @@ GOOD_K = [[114.5, 0, 64.6], [0, 114.7, 48.0], [0, 0, 1]]
 )  # fmt: skip
 def test_predict_cli_bad_image_or_camera(tmp_path, photo, capsys, image, camera, match):
     """Input files are checked before any model loads (the run folder here is empty)."""
-    if image is None:
-        image_path = photo
-    else:
-        image_path = tmp_path / image
-        {"empty.png": lambda p: p.write_bytes(b""),
-         "garbage.png": lambda p: p.write_bytes(b"\x89PNG\r\n\x1a\n garbage"),
-         "text.jpg": lambda p: p.write_text("hello"),
-         "folder.png": lambda p: p.mkdir(),
-         }.get(image, lambda p: None)(image_path)  # fmt: skip
+    image_path = photo if image is None else tmp_path / image[0]
+    if image is not None and image[1] is not None:
+        _write_bad_file(image_path, image[1])
     args = ["--checkpoint", str(tmp_path), "--image", str(image_path)]
     args += ["--out", str(tmp_path / "o.png")]
     if camera == "missing":
@@ -1017,11 +1014,12 @@ def test_convert_cli_errors_are_one_line(tmp_path, capsys):
         (["darknet", str(tmp_path / "short.weights"), "o3"], "short.weights: 3 bytes is too short"),
         (["darknet", str(tmp_path / "odd.weights"), "o4", "--width", "0.0625"],
          "odd.weights: 100 floats after the header match no layout"),
-        (["darknet", "x.weights", str(tmp_path / "taken")], "taken/variables exists"),
     ]:  # fmt: skip
         err = _cli_error(capsys, convert.main, argv)
         assert needle in err.splitlines()[0], err
     assert not any((tmp_path / o).exists() for o in ("o1", "o2", "o3", "o4"))
+    with pytest.raises(FileExistsError, match="taken/variables exists"):  # checked first
+        convert.main(["darknet", "x.weights", str(tmp_path / "taken")])
 
 
 class _Sentinel:
