@@ -94,7 +94,11 @@ def _refine_loss(model, objects, images, K, obj_idx, R_gt, t_gt, marn_vars, R0, 
 
 
 def test_refinement_gradient_matches_finite_differences(setup):
-    """d L_ref / d (initial translation) through render, crop and MARN vs central differences."""
+    """d L_ref / d (initial translation) through render, crop and MARN vs central differences.
+
+    The render's share of the gradient is checked to be large enough (10-25 % here, measured
+    against `pipeline.stop_gradient_render`) that a missing render gradient fails the test.
+    """
     cfg, ds, objects, model, variables, images = setup
     sample = ds[0]
     images_f = jnp.asarray(images[:1], jnp.float32) / 255.0
@@ -104,13 +108,22 @@ def test_refinement_gradient_matches_finite_differences(setup):
     t_gt = jnp.asarray(sample.instances.t[:1])
     R0 = R_gt[None] @ geometry.axis_angle_to_rotmat(jnp.array([0.1, -0.05, 0.08]))
     t0 = (t_gt + jnp.array([[0.01, -0.008, 0.03]]))[None]
-    loss = functools.partial(
-        _refine_loss, model, objects, images_f, K, obj_idx, R_gt, t_gt, variables["marn"], R0
+
+    def loss_of(m):
+        args = (m, objects, images_f, K, obj_idx, R_gt, t_gt, variables["marn"], R0)
+        return jax.jit(functools.partial(_refine_loss, *args))
+
+    loss = loss_of(model)
+    g = np.asarray(jax.grad(loss)(t0)).ravel()
+    no_render = PoseModel(
+        cfg=override(cfg, **{"pipeline.stop_gradient_render": True}), num_classes=model.num_classes
     )
-    g = jax.grad(loss)(t0)
-    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.abs(g).max()) > 0
-    h = 3e-4  # the raster is piecewise: larger steps cross pixel boundaries
+    g_stop = np.asarray(jax.grad(loss_of(no_render))(t0)).ravel()
+    assert np.all(np.isfinite(g)) and np.abs(g - g_stop).min() > 0.05 * np.abs(g).max()
+    # Steps of 1e-4 m move the object ~0.01 px here; larger ones cross the jumps of the raster
+    # inside the silhouette (creases of flat-shaded meshes), which antialiasing does not smooth.
+    h = 1e-4
     for axis in range(3):
         e = jnp.zeros_like(t0).at[..., axis].set(h)
         fd = (loss(t0 + e) - loss(t0 - e)) / (2 * h)
-        np.testing.assert_allclose(float(g[..., axis].squeeze()), float(fd), rtol=0.1, atol=2e-3)
+        np.testing.assert_allclose(g[axis], float(fd), rtol=0.05, atol=2e-3)
