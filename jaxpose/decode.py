@@ -201,7 +201,7 @@ def decode(
     row_all = idx // (C * S2)
 
     def one_image(f, K):
-        above = f["conf"] >= conf_threshold
+        above = (f["conf"] >= conf_threshold) & jnp.isfinite(f["conf"])
         rank_score = jnp.where(above, f["conf"], -jnp.inf)
         _, top = jax.lax.top_k(rank_score, k)  # (k,) sorted by decreasing score
         q = quat_normalize(f["quat"][top])
@@ -212,7 +212,12 @@ def decode(
         cls = cls_all[top]
         uv, _ = project_box(jnp.broadcast_to(K, (k, 3, 3)), R, t, corners[cls])
         box = jnp.concatenate([jnp.min(uv, axis=-2), jnp.max(uv, axis=-2)], axis=-1)
-        ok = above[top] & (tz > 0)
+        finite = (
+            jnp.all(jnp.isfinite(R), axis=(-2, -1))
+            & jnp.all(jnp.isfinite(t), axis=-1)
+            & jnp.all(jnp.isfinite(box), axis=-1)
+        )
+        ok = above[top] & (tz > 0) & finite
         keep = nms_keep(box, cls, ok, nms_iou)
         # Kept candidates first, in score order (stable), then the first D.
         order = jnp.argsort(~keep, stable=True)
@@ -225,15 +230,20 @@ def decode(
         valid = keep[order] & slot_ok
         sel = top[order]
         score = jnp.where(valid, f["conf"][sel], 0.0).astype(dtype)
+
+        def filled(x, filler):  # invalid slots hold a finite placeholder, never NaN / inf
+            v = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+            return jnp.where(v, x, jnp.broadcast_to(jnp.asarray(filler, x.dtype), x.shape))
+
         return Detections(
             class_idx=cls[order].astype(jnp.int32),
             cell_ij=jnp.stack([row_all[sel], col_all[sel]], axis=-1).astype(jnp.int32),
-            quat=q[order],
-            R=R[order],
-            center_px=c[order],
-            t_z_m=tz[order],
-            t=t[order],
-            box_xyxy=box[order],
+            quat=filled(q[order], [1.0, 0.0, 0.0, 0.0]),
+            R=filled(R[order], jnp.eye(3)),
+            center_px=filled(c[order], [0.0, 0.0]),
+            t_z_m=filled(tz[order], 1.0),
+            t=filled(t[order], [0.0, 0.0, 1.0]),
+            box_xyxy=filled(box[order], [0.0, 0.0, 0.0, 0.0]),
             score=score,
             valid=valid,
         )

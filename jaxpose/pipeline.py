@@ -160,7 +160,7 @@ def sanitize_pose(
     R (..., 3, 3), t (..., 3) -> (R, t, ok (...)): R = identity, t = (0, 0, 1 m) where not ok.
     """
     ok = jnp.all(jnp.isfinite(R), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), axis=-1)
-    ok = ok & (t[..., 2] > min_t_z_m)
+    ok = ok & (t[..., 2] >= min_t_z_m)  # bounded_update clamps depth to exactly min_t_z_m
     eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
     R = jnp.where(ok[..., None, None], R, eye)
     t_default = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], t.dtype), t.shape)
@@ -339,8 +339,13 @@ def _as_float_images(images: jax.Array) -> jax.Array:
 
 def check_images(images: Any, height: int | None = None, width: int | None = None) -> None:
     """Raise a ValueError naming `images` unless it is (B, H, W, 3) uint8 or float."""
-    shape = tuple(getattr(images, "shape", ()))
-    dtype = getattr(images, "dtype", None)
+    if not hasattr(images, "shape"):
+        raise ValueError(
+            f"images: expected an array (B, H, W, 3), got {type(images).__name__} "
+            "(wrap it with np.asarray)"
+        )
+    shape = tuple(images.shape)
+    dtype = images.dtype
     if len(shape) != 4 or shape[-1] != 3:
         raise ValueError(f"images: expected shape (B, H, W, 3) RGB, got {shape}")
     if dtype is None or not (jnp.issubdtype(dtype, jnp.floating) or jnp.dtype(dtype) == jnp.uint8):
@@ -349,6 +354,35 @@ def check_images(images: Any, height: int | None = None, width: int | None = Non
         raise ValueError(
             f"images: expected {height} x {width} images (the camera's size), got {shape[1]} x {shape[2]}"
         )
+
+
+def check_camera(camera: Any) -> tuple[np.ndarray, int | None, int | None]:
+    """camera: K (3, 3) or {"K", "height", "width"} -> (K float32, height, width).
+
+    Raises a ValueError naming `camera` unless K is a finite pinhole matrix (fx, fy > 0,
+    last row 0 0 1).
+    """
+    if isinstance(camera, dict):
+        if "K" not in camera:
+            raise ValueError(f"camera: a dict needs a 'K' entry, got keys {sorted(camera)}")
+        K = camera["K"]
+        height, width = camera.get("height"), camera.get("width")
+        if (height is None) != (width is None):
+            raise ValueError("camera: give both 'height' and 'width', or neither")
+    else:
+        K, height, width = camera, None, None
+    try:
+        K = np.asarray(K, np.float32)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"camera: K is not a numeric 3 x 3 matrix ({e})") from None
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"camera: expected a finite 3 x 3 intrinsics matrix, got shape {K.shape}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+        raise ValueError(
+            "camera: not an intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with "
+            f"fx, fy > 0: got {K.tolist()}"
+        )
+    return K, height, width
 
 
 @functools.cache
@@ -384,13 +418,7 @@ def make_estimator(
     The returned function also works inside the caller's own `jax.jit`, `jax.vmap` (over a
     leading axis of images) and `jax.grad` (with respect to the images).
     """
-    if isinstance(camera, dict):
-        K = np.asarray(camera["K"], np.float32)
-        height, width = camera.get("height"), camera.get("width")
-    else:
-        K, height, width = np.asarray(camera, np.float32), None, None
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"camera: expected a finite 3 x 3 intrinsics matrix, got shape {K.shape}")
+    K, height, width = check_camera(camera)
     model = PoseModel(cfg=config, num_classes=objects.num_classes)
     iterations = config.pipeline.iterations if iterations is None else iterations
     K = jnp.asarray(K)
