@@ -21,6 +21,7 @@ resumed run repeats exactly the batches and keys of an uninterrupted one.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import sys
@@ -469,11 +470,24 @@ def build_datasets(cfg: Config):
     else:
         preset = d.dataset
     if not root.is_dir():
-        raise SystemExit(f"data.root {root} is not a folder (dataset {d.dataset!r})")
+        raise FileNotFoundError(f"data.root {root} is not a folder (dataset {d.dataset!r})")
     # instances less than 10% visible get no target and are not scored (BOP convention)
     train_ds = bop.BopDataset(root, split=d.train_split, preset=preset, min_visib_fract=0.1)
     test_ds = bop.BopDataset(root, split=d.test_split, preset=preset, min_visib_fract=0.1)
     return train_ds, test_ds
+
+
+class SetupError(Exception):
+    """Bad input found while a run is set up (dataset, pretrained weights, checkpoint); the
+    message names the file. The CLI prints it as one line."""
+
+
+@contextlib.contextmanager
+def _setup_errors():
+    try:
+        yield
+    except (OSError, ValueError, RuntimeError) as e:
+        raise SetupError(str(e)) from e
 
 
 def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -> dict[str, Any]:
@@ -487,8 +501,9 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
         jax.distributed.initialize()
     (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
 
-    train_ds, test_ds = build_datasets(cfg)
-    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
+    with _setup_errors():
+        train_ds, test_ds = build_datasets(cfg)
+        objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     mesh = make_mesh()
     n_dev, n_proc = len(jax.devices()), jax.process_count()
@@ -512,11 +527,13 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
     state = create_train_state(model, optimizer, init_key(cfg.train.seed))
 
     if cfg.train.init_from:
-        state = state.replace(variables=graft_pretrained(state.variables, cfg.train.init_from))
+        with _setup_errors():
+            state = state.replace(variables=graft_pretrained(state.variables, cfg.train.init_from))
     ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
     start = 0
     if resume and ckpt.latest_step() is not None:
-        state, meta = ckpt.restore(ckpt.latest_step(), state)
+        with _setup_errors():
+            state, meta = ckpt.restore(ckpt.latest_step(), state)
         loader.restore(meta["loader"])
         start = int(state.step)
         print(f"resumed from step {start} ({workdir / 'checkpoints'})", flush=True)
@@ -706,7 +723,10 @@ def main(argv: list[str] | None = None) -> None:
     except ConfigError as e:
         parser.error(str(e))
     workdir = Path(args.workdir or f"runs/{cfg.name}")
-    result = train_and_evaluate(cfg, workdir, resume=args.resume)
+    try:
+        result = train_and_evaluate(cfg, workdir, resume=args.resume)
+    except SetupError as e:
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
     print(json.dumps({"step": result["step"], **result["eval"].get("summary", {})}, indent=1))
 
 
