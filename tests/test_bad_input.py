@@ -366,7 +366,7 @@ def estimate(objects):
         (np.zeros((2, H, W, 3), bool), "uint8 or float dtype, got bool"),
         (np.zeros((2, H, W, 3), np.complex64), "uint8 or float dtype, got complex64"),
         (np.zeros((2, 2 * H, 2 * W, 3), np.uint8), "expected 96 x 128 images .* got 192 x 256"),
-        ([np.zeros((H, W, 3), np.uint8)], r"shape \(B, H, W, 3\) RGB, got \(\)"),
+        ([np.zeros((H, W, 3), np.uint8)], r"expected an array .* got list"),
     ],
 )
 def test_estimator_rejects_bad_images(estimate, images, match):
@@ -388,16 +388,17 @@ def test_estimator_rejects_bad_camera(objects, camera, match):
         make_estimator(None, objects, camera, cfg)
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline.make_estimator: reported, not fixed here")
 @pytest.mark.parametrize(
-    "camera",
+    "camera, match",
     [
-        {"height": H, "width": W},  # no "K": raises a bare KeyError today
-        np.zeros((3, 3)),  # finite but no camera (fx = fy = 0): accepted today
+        ({"height": H, "width": W}, "needs a 'K' entry"),
+        (np.zeros((3, 3)), "not an intrinsics matrix"),
+        ({"K": np.eye(3), "height": H}, "both 'height' and 'width'"),
+        ({"K": [["a"] * 3] * 3}, "not a numeric"),
     ],
 )
-def test_estimator_rejects_camera_without_intrinsics(objects, camera):
-    with pytest.raises(ValueError, match="camera"):
+def test_estimator_rejects_camera_without_intrinsics(objects, camera, match):
+    with pytest.raises(ValueError, match=f"camera: .*{match}"):
         make_estimator(None, objects, camera, load_config("configs/tiny"))
 
 
@@ -546,6 +547,26 @@ def test_train_cli_config_errors(capsys, argv, needle):
 
     err = _cli_error(capsys, train.main, argv)
     assert needle in err, err
+
+
+@pytest.mark.parametrize(
+    "overrides, needle",
+    [
+        (["data.dataset=lm", "data.root={tmp}/nowhere"], "nowhere"),
+        (["train.init_from={tmp}/no_weights"], "no_weights"),
+    ],
+)
+def test_train_cli_setup_errors_are_one_line(capsys, tmp_path, tiny_dataset_root, overrides,
+                                             needle):  # fmt: skip
+    """Bad data / pretrained-weight paths found while a run is set up: one line, no traceback."""
+    from jaxpose import train
+
+    from test_train import tiny_overrides
+
+    argv = ["--config", "configs/tiny", "--workdir", str(tmp_path / "run"),
+            *tiny_overrides(tiny_dataset_root, 1)] + [o.format(tmp=tmp_path) for o in overrides]  # fmt: skip
+    err = _cli_error(capsys, train.main, argv)
+    assert needle in err and "Traceback" not in err, err
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -889,7 +910,6 @@ def test_no_detection_then_refinement_stays_finite(model, objects, random_variab
         np.testing.assert_array_equal(det.score, 0.0)
 
 
-@pytest.mark.xfail(strict=True, reason="decode.decode: NaN PPN outputs give NaN filler (reported)")
 def test_decode_invalid_slots_hold_finite_filler(objects):
     K_416 = jnp.array([[[400.0, 0, 207.5], [0, 400, 207.5], [0, 0, 1]]])
     out = _ppn_outputs(objects.num_classes, fill=np.nan)
