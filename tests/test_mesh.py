@@ -33,7 +33,8 @@ def test_load_ply_vertex_colors_mm_to_m(tmp_path):
     np.testing.assert_allclose(mesh.bbox_min, [-0.03, -0.02, -0.04], atol=1e-7)
     np.testing.assert_allclose(mesh.bbox_max, [0.03, 0.02, 0.04], atol=1e-7)
     np.testing.assert_allclose(np.linalg.norm(mesh.vertex_normals, axis=1), 1.0, atol=1e-5)
-    in_m = load_mesh(path, units="m")
+    with pytest.warns(UserWarning, match="millimetres read as metres"):
+        in_m = load_mesh(path, units="m")  # a 108 m object: the units check warns
     np.testing.assert_allclose(in_m.vertices, tm.vertices, atol=1e-5)
 
 
