@@ -9,7 +9,9 @@ image (the pipeline's shapes are static: every detection slot is refined, so the
 `max_detections`, not what PPN finds), batch 1 and larger, float32 and bfloat16 compute.
 Compile time is reported apart; steady state is the median of `--repeats` timed calls after
 `--warmup` calls (spread: 10th / 90th percentile). FLOPs per frame come from XLA's cost
-analysis of the compiled function. Weights are random (speed does not depend on them).
+analysis of the compiled function; XLA counts a loop body once, so a full-model row's
+`gflops_per_frame` is PPN's plus `iterations` times the body's (`loop_body_counted_once`
+keeps XLA's raw figure). Weights are random (speed does not depend on them).
 Prints a table and writes JSON to bench/results/fps_<device>.json.
 
 `--stages` adds a breakdown of one refinement iteration (for the first dtype, each batch and
@@ -131,6 +133,7 @@ def run(args) -> list[dict]:
                         "gflops_per_frame": (r["flops"] / batch / 1e9) if r["flops"] else None,
                     }
                     rows.append(row)
+                    add_loop_flops(rows)
                     print(format_row(row), flush=True)
                     if args.out:
                         save(args, rows)
@@ -242,7 +245,22 @@ def format_row(r: dict) -> str:
     )
 
 
+def add_loop_flops(rows: list[dict]) -> None:
+    """XLA's cost analysis counts the body of the refinement `lax.scan` once: rescale full-model
+    rows to PPN + T x (one iteration), from the PPN row of the same batch and dtype."""
+    ppn = {(r["batch"], r["dtype"]): r["flops"] for r in rows if r["case"] == "PPN"}
+    for r in rows:
+        base = ppn.get((r["batch"], r["dtype"]))
+        if not r["case"].startswith("full") or not r["flops"] or not base:
+            continue
+        r.setdefault("loop_body_counted_once", {"flops": r["flops"]})
+        raw = r["loop_body_counted_once"]["flops"]
+        r["flops"] = base + r["iterations"] * (raw - base)
+        r["gflops_per_frame"] = r["flops"] / r["batch"] / 1e9
+
+
 def save(args, rows):
+    add_loop_flops(rows)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
