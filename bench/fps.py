@@ -175,10 +175,10 @@ def stage_rows(args, objects, dtype: str) -> list[dict]:
             Rb, tb = R.reshape(batch, detections, 3, 3), t.reshape(batch, detections, 3)
             crop_a = jax.random.uniform(key, (n, size, size, 3), jnp.float32)
 
-            def f_render(R, t, K_crop, idx=idx):
+            def f_render(R, t, K_crop, idx=idx, meshes=meshes, size=size):
                 return render(meshes, idx, R, t, K_crop, height=size, width=size).rgb
 
-            def f_crop(images, K, Rb, tb, bmin=bmin, bmax=bmax):
+            def f_crop(images, K, Rb, tb, bmin=bmin, bmax=bmax, size=size):
                 def per_slot(R_s, t_s, bmin_s, bmax_s):
                     return crops.real_crop(
                         images, K, R_s, t_s, bmin_s, bmax_s, (size, size), 10.0, 1.0
@@ -233,15 +233,18 @@ def ppn_only(model, variables, objects, images, K):
     )
 
 
-HEADER = f"{'case':<17} {'D':>2} {'B':>4} {'dtype':<9} {'ms/frame':>9} {'fps':>9} {'p10-p90 ms/frame':>18} {'compile s':>9} {'GFLOP/f':>8}"
+HEADER = (
+    f"{'case':<17} {'D':>2} {'B':>4} {'dtype':<9} {'ms/frame':>9} {'fps':>9} "
+    f"{'p10-p90 ms/frame':>18} {'compile s':>9} {'GFLOP/f':>8}"
+)
 
 
 def format_row(r: dict) -> str:
     spread = f"{1e3 * r['p10_s'] / r['batch']:.2f}-{1e3 * r['p90_s'] / r['batch']:.2f}"
     gf = f"{r['gflops_per_frame']:.1f}" if r["gflops_per_frame"] else "-"
     return (
-        f"{r['case']:<17} {r['detections']:>2} {r['batch']:>4} {r['dtype']:<9} {r['ms_per_frame']:>9.2f}"
-        f" {r['fps']:>9.1f} {spread:>18} {r['compile_s']:>9.1f} {gf:>8}"
+        f"{r['case']:<17} {r['detections']:>2} {r['batch']:>4} {r['dtype']:<9} "
+        f"{r['ms_per_frame']:>9.2f} {r['fps']:>9.1f} {spread:>18} {r['compile_s']:>9.1f} {gf:>8}"
     )
 
 

@@ -56,7 +56,7 @@ class ObjectSet:
 
     @classmethod
     def from_dataset(cls, dataset: Any, num_points: int, seed: int = 0) -> ObjectSet:
-        """Load, convert (mm -> m) and stack the models of a BopDataset, in `dataset.obj_ids` order."""
+        """Load, convert (mm -> m) and stack the models of a BopDataset (obj_ids order)."""
         from renderers import load_mesh, stack_meshes
 
         meshes = [load_mesh(dataset.model_path(o), units="mm") for o in dataset.obj_ids]
@@ -300,7 +300,9 @@ def estimate_poses(
     K: jax.Array,
     iterations: int | None = None,
 ) -> Poses:
-    """PPN + decode + refinement, inference mode. images (B, H, W, 3) float32 [0, 1], K (B, 3, 3)."""
+    """PPN + decode + refinement, inference mode.
+
+    images (B, H, W, 3) float32 [0, 1], K (B, 3, 3)."""
     cfg = model.cfg
     p = cfg.pipeline
     iterations = p.iterations if iterations is None else iterations
@@ -352,7 +354,8 @@ def check_images(images: Any, height: int | None = None, width: int | None = Non
         raise ValueError(f"images: expected uint8 or float dtype, got {dtype}")
     if height is not None and (shape[1], shape[2]) != (height, width):
         raise ValueError(
-            f"images: expected {height} x {width} images (the camera's size), got {shape[1]} x {shape[2]}"
+            f"images: expected {height} x {width} images (the camera's size), "
+            f"got {shape[1]} x {shape[2]}"
         )
 
 

@@ -709,7 +709,7 @@ def _progress(cfg: Config, start: int, total: int):
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m jaxpose.train",
-        description="Train PPN + MARN jointly. Overrides: section.field=value, e.g. train.steps=100.",
+        description="Train PPN + MARN jointly. Overrides: section.field=value, e.g. train.steps=5",
     )
     parser.add_argument(
         "--config", default="configs/synthetic", help="config file (configs/<name>)"

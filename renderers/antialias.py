@@ -5,12 +5,13 @@ pixels that an object edge crosses. We blend colours across silhouette edges by 
 lies from the pixel centres, which makes the image a continuous function of the vertex positions:
 
 1. For every pair of 4-neighbour pixels P, Q (Q right of or below P) whose triangles differ and
-   do not share a vertex (neighbouring triangles of one surface), the *front* pixel F is the covered one, or the nearer one
-   (z-buffer) if both are covered; O is the other. Starting at F's triangle we walk along the
-   segment F -> O (at most ``MAX_WALK`` triangles, through the mesh's edge adjacency) to the
-   edge where it leaves the triangle; a boundary edge, or an edge whose neighbouring triangle
-   folds back in screen space (its third vertex lies on the same side of the edge as ours), is
-   a *silhouette* edge. Reaching O's own triangle means there is no silhouette between F and O.
+   do not share a vertex (neighbouring triangles of one surface), the *front* pixel F is the
+   covered one, or the nearer one (z-buffer) if both are covered; O is the other. Starting at
+   F's triangle we walk along the segment F -> O (at most ``MAX_WALK`` triangles, through the
+   mesh's edge adjacency) to the edge where it leaves the triangle; a boundary edge, or an edge
+   whose neighbouring triangle folds back in screen space (its third vertex lies on the same
+   side of the edge as ours), is a *silhouette* edge. Reaching O's own triangle means there is
+   no silhouette between F and O.
 2. The silhouette edge (a, b) crosses the segment at t = s(F) / (s(F) - s(O)),
    s(X) = cross(b - a, X - a), t in [0, 1] from F's centre. Along the pair's axis F's pixel is
    covered by the front surface over a length 1/2 + t and O's over t - 1/2: if t < 1/2 the

@@ -559,12 +559,13 @@ def test_train_cli_config_errors(capsys, argv, needle):
 def test_train_cli_setup_errors_are_one_line(capsys, tmp_path, tiny_dataset_root, overrides,
                                              needle):  # fmt: skip
     """Bad data / pretrained-weight paths found while a run is set up: one line, no traceback."""
-    from jaxpose import train
-
     from test_train import tiny_overrides
 
+    from jaxpose import train
+
+    extra = [o.format(tmp=tmp_path) for o in overrides]
     argv = ["--config", "configs/tiny", "--workdir", str(tmp_path / "run"),
-            *tiny_overrides(tiny_dataset_root, 1)] + [o.format(tmp=tmp_path) for o in overrides]  # fmt: skip
+            *tiny_overrides(tiny_dataset_root, 1), *extra]  # fmt: skip
     err = _cli_error(capsys, train.main, argv)
     assert needle in err and "Traceback" not in err, err
 
