@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 from conftest import TINY_DATA, TINY_HW
 
-from jaxpose.config import load_config
+from jaxpose.config import load_config, override
 from jaxpose.data.bop import BopDataset
 from jaxpose.data.loader import Loader
 from jaxpose.pipeline import ObjectSet, PoseModel
 from jaxpose.train import (
+    compute_losses,
     create_train_state,
     device_batch,
     init_key,
@@ -105,6 +106,53 @@ def test_frozen_flownet_and_nan_step_leave_parameters(step_setup):
         lambda a, b: bool(jnp.all(a == b)), params_of(state.variables), params_of(new.variables)
     )
     assert all(jax.tree.leaves(same)), "a non-finite step must not change parameters"
+
+
+def test_ref_loss_gradient_reaches_ppn_and_matches_finite_differences(step_setup):
+    """L_ref of MARN fed PPN's poses (marn_gt_fraction 0): its gradient with respect to PPN's
+    parameters runs through the refinement (render, crops, MARN) and matches central
+    differences along a random direction of PPN's translation and rotation head biases."""
+    cfg, objects, batch, state, _ = step_setup
+    cfg = override(cfg, **{"train.marn_gt_fraction": 0.0})
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    # MARN's heads start at the exact identity update (no gradient through the render):
+    # randomise them so the refined pose, and L_ref, depend on the rendered crop
+    marn = state.variables["marn"]
+    pose_block = jax.tree.map(
+        lambda x: x + 0.05 * jax.random.normal(jax.random.PRNGKey(1), x.shape, x.dtype),
+        marn["params"]["pose_block"],
+    )
+    marn = {**marn, "params": {**marn["params"], "pose_block": pose_block}}
+    variables = {**state.variables, "marn": marn}
+    key = jax.random.PRNGKey(3)
+    lambdas = lambdas_for_epoch(cfg, 0)
+
+    def l_ref(ppn_params):
+        v = {**variables, "ppn": {**variables["ppn"], "params": ppn_params}}
+        _, (terms, _) = compute_losses(model, v, objects, batch, key, lambdas, train=False)
+        return terms["L_ref"]
+
+    params = variables["ppn"]["params"]
+    loss = jax.jit(l_ref)
+    grad = jax.jit(jax.grad(l_ref))(params)
+    heads = ("block_a", "block_b")
+    for head in heads:
+        g = np.asarray(grad[head]["out"]["bias"])
+        assert np.all(np.isfinite(g)) and np.abs(g).max() > 0, head
+    rng = np.random.default_rng(0)
+    direction = jax.tree.map(jnp.zeros_like, params)
+    for head in heads:
+        b = params[head]["out"]["bias"]
+        direction[head]["out"]["bias"] = jnp.asarray(rng.normal(size=b.shape), b.dtype)
+    analytic = sum(
+        float(jnp.vdot(grad[h]["out"]["bias"], direction[h]["out"]["bias"])) for h in heads
+    )
+    h = 1e-4  # moves the poses by ~1e-4 m / rad: below the raster's jumps (test_pipeline)
+    plus = jax.tree.map(lambda p, d: p + h * d, params, direction)
+    minus = jax.tree.map(lambda p, d: p - h * d, params, direction)
+    fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
+    print(f"directional derivative: analytic {analytic:.6g}, central differences {fd:.6g}")
+    np.testing.assert_allclose(analytic, fd, rtol=0.05, atol=1e-4)
 
 
 SHARDING_SCRIPT = textwrap.dedent(
