@@ -3,6 +3,7 @@
     python -m jaxpose.evaluate --checkpoint runs/tiny [--split test] [--iterations N]
     python -m jaxpose.evaluate --checkpoint runs/v1 runs/v2 runs/v3 runs/v4 \
         --labels v1 v2 v3 v4 --out eval/ablation          # the paper's ablation table
+    python -m jaxpose.evaluate --checkpoint runs/tiny --init perturbed-gt   # MARN alone
 
 `evaluate_dataset` runs the estimator over a BOP split and scores PPN alone (stage 0) and the
 pose after each refinement iteration (stages 1..T). Matching follows the BOP convention: for
@@ -23,10 +24,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import sys
 import time
+import types
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -78,8 +81,8 @@ def match_instances(
     return match
 
 
-def stage_names(iterations: int) -> list[str]:
-    return ["PPN"] + [f"iter {k}" for k in range(1, iterations + 1)]
+def stage_names(iterations: int, first: str = "PPN") -> list[str]:
+    return [first] + [f"iter {k}" for k in range(1, iterations + 1)]
 
 
 def dataset_kind(dataset: Any) -> str:
@@ -106,6 +109,7 @@ def evaluate_predictions(
     metric_keys: Sequence[str] = DEFAULT_ABLATION_METRICS,
     progress: bool = False,
     warmup: bool = True,
+    first_stage: str = "PPN",
 ) -> dict[str, Any]:
     """The evaluation loop, for any estimator.
 
@@ -114,7 +118,7 @@ def evaluate_predictions(
       `eval_objects`. samples: a sequence of `data.bop.Sample` (a BopDataset or a list).
     Returns the dict documented in `evaluate_dataset`.
     """
-    names = stage_names(iterations)
+    names = stage_names(iterations, first_stage)
     obj_ids = [o.obj_id for o in eval_objects]
     index_of = {o: k for k, o in enumerate(obj_ids)}
     accs = {s: metrics.MetricAccumulator(eval_objects) for s in names}
@@ -230,10 +234,16 @@ def evaluate_dataset(
     max_images: int | None = None,
     iterations: int | None = None,
     progress: bool = False,
+    init: str = "ppn",
+    perturb_seed: int = 0,
 ) -> dict[str, Any]:
     """Score the estimator on `dataset` (a BopDataset whose obj_ids are the ObjectSet's order).
 
     max_images: evaluate at most this many images, spread evenly over the split.
+    init: "ppn" (the method: PPN's detections, then refinement) or "perturbed-gt" (MARN alone,
+    the DeepIM-style diagnostic: every ground-truth pose perturbed as in training, by
+    train.perturb_* of the config, seeded per image by `perturb_seed`, then refined; stage 0
+    is the perturbed input, so the table shows what refinement does, whatever PPN can).
     Returns a dict with "tables" {stage: metrics.EvalTable}; "summary": flat scalars for
     logging (object-mean ADD(-S), 2D-Proj, ADD(-S) < 2 cm, ADD-S AUC per stage, fps); "text":
     the stages side by side in the paper's layout; "fps", "images", "seconds" (estimator time),
@@ -244,13 +254,23 @@ def evaluate_dataset(
     """
     iterations = model.cfg.pipeline.iterations if iterations is None else iterations
     eval_objects = objects_info(dataset, objects)
-    run = jitted_estimator(model, iterations)
     samples = _Subset(dataset, subset_indices(len(dataset), max_images))
+    if init == "ppn":
+        run = jitted_estimator(model, iterations)
 
-    def predict(sample):
-        K = np.asarray(sample.K, np.float32)
-        return jax.device_get(run(variables, objects, K, np.asarray(sample.rgb)[None]))
+        def predict(sample):
+            K = np.asarray(sample.K, np.float32)
+            return jax.device_get(run(variables, objects, K, np.asarray(sample.rgb)[None]))
 
+        first = "PPN"
+    elif init == "perturbed-gt":
+        index_of = {o.obj_id: k for k, o in enumerate(eval_objects)}
+        predict = _perturbed_gt_predictor(
+            model, variables, objects, index_of, iterations, perturb_seed
+        )
+        first = "perturbed GT"
+    else:
+        raise ValueError(f"init: expected 'ppn' or 'perturbed-gt', got {init!r}")
     kind = dataset_kind(dataset)
     return evaluate_predictions(
         predict,
@@ -259,7 +279,63 @@ def evaluate_dataset(
         iterations,
         metric_keys=DATASET_METRICS.get(kind, DEFAULT_ABLATION_METRICS),
         progress=progress,
+        first_stage=first,
     )
+
+
+@functools.cache
+def _jitted_perturb_and_refine(model: PoseModel, iterations: int):
+    from jaxpose.data.targets import perturb_pose
+    from jaxpose.pipeline import refine
+
+    t_cfg = model.cfg.train
+
+    @jax.jit
+    def run(marn_vars, objects, image, K, R, t, obj_idx, key):
+        R0, t0 = perturb_pose(
+            key,
+            R,
+            t,
+            objects.meshes.diameter[obj_idx],
+            rot_range_deg=(t_cfg.perturb_rot_deg_min, t_cfg.perturb_rot_deg_max),
+            trans_range_frac=(0.0, t_cfg.perturb_trans_frac_max),
+        )
+        return refine(model, marn_vars, objects, image, K, R0, t0, obj_idx, iterations)
+
+    return run
+
+
+def _perturbed_gt_predictor(model, variables, objects, index_of, iterations, seed):
+    """predict(sample) for init="perturbed-gt": one slot per GT instance, padded to a power of
+    two (few compiled shapes); padding slots are invalid."""
+    run = _jitted_perturb_and_refine(model, iterations)
+
+    def predict(sample):
+        inst = sample.instances
+        n = len(inst.obj_id)
+        d = 1 << max(n - 1, 0).bit_length()
+        idx = np.zeros((1, d), np.int32)
+        R = np.broadcast_to(np.eye(3, dtype=np.float32), (1, d, 3, 3)).copy()
+        t = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (1, d, 1))
+        idx[0, :n] = [index_of[int(o)] for o in inst.obj_id]
+        R[0, :n] = inst.R
+        t[0, :n] = inst.t
+        image = np.asarray(sample.rgb, np.float32)[None] / 255.0
+        K = np.asarray(sample.K, np.float32)[None]
+        key = jax.random.fold_in(
+            jax.random.fold_in(jax.random.PRNGKey(seed), int(sample.scene_id)), int(sample.im_id)
+        )
+        ref = jax.device_get(run(variables["marn"], objects, image, K, R, t, idx, key))
+        valid = np.asarray(ref.valid).reshape(1, d) & (np.arange(d) < n)[None]
+        return types.SimpleNamespace(
+            obj_idx=idx,
+            score=valid.astype(np.float32),
+            valid=valid,
+            R_iters=np.asarray(ref.R_iters).reshape(1, d, iterations + 1, 3, 3),
+            t_iters=np.asarray(ref.t_iters).reshape(1, d, iterations + 1, 3),
+        )
+
+    return predict
 
 
 class _Subset:
@@ -509,6 +585,10 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.ArgumentParser, arg
                    "test_targets_bop19.json")  # fmt: skip
     p.add_argument("--min-visib", type=float, default=0.0, help="drop less visible instances")
     p.add_argument("--iterations", type=int, default=None, help="refinement iterations")
+    p.add_argument("--init", choices=("ppn", "perturbed-gt"), default="ppn",
+                   help="what refinement starts from: PPN's detections (the method) or ground "
+                   "truth perturbed as in training (MARN alone)")  # fmt: skip
+    p.add_argument("--perturb-seed", type=int, default=0, help="seed of --init perturbed-gt")
     p.add_argument("--max-images", type=int, default=None, help="at most this many (spread)")
     p.add_argument("--out", default=None, help="output folder (default CHECKPOINT/eval)")
     p.add_argument("--all-stages", action="store_true", help="a BOP CSV for every stage")
@@ -555,6 +635,8 @@ def main(argv: Sequence[str] | None = None) -> list[RunResult]:
             max_images=args.max_images,
             iterations=args.iterations,
             progress=not args.no_progress,
+            init=args.init,
+            perturb_seed=args.perturb_seed,
         )
         run = RunResult(label, str(ckpt), step, cfg, dataset_kind(dataset), dataset.split, result)
         runs.append(run)

@@ -422,6 +422,37 @@ def test_cli_side_by_side_checkpoints(tiny_run, tmp_path, capsys):
     assert (tmp_path / "v2_synthetic-test.csv").is_file()
 
 
+def test_perturbed_gt_init_scores_the_perturbation_then_refinement(tiny_run, capsys):
+    """--init perturbed-gt: stage 0 is the ground truth perturbed as in training (an ADD error
+    of at most one diameter plus the 45 deg rotation's chord on every instance); an
+    identity-update MARN leaves it unchanged, a random one moves it."""
+    from jaxpose.train import load_trained
+
+    cfg, variables, objects, test_ds, _ = load_trained(tiny_run)
+    model = evaluate.PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    kw = dict(max_images=2, iterations=2, init="perturbed-gt", perturb_seed=1)
+    moved = evaluate.evaluate_dataset(model, variables, objects, test_ds, **kw)
+    assert moved["stages"] == ["perturbed GT", "iter 1", "iter 2"]
+    identity = {**variables, "marn": model.init(jax.random.key(0, impl="rbg"))["marn"]}
+    still = evaluate.evaluate_dataset(model, identity, objects, test_ds, **kw)
+    n_inst = sum(len(test_ds[int(i)].instances.obj_id) for i in evaluate.subset_indices(
+        len(test_ds), 2))  # fmt: skip
+    diam = {o.obj_id: o.diameter_m for o in evaluate.objects_info(test_ds, objects)}
+    seen, changed = 0, False
+    for obj_id, e0 in still["errors"]["perturbed GT"].items():
+        add0 = np.asarray(e0["add"])
+        seen += len(add0)
+        chord = 2 * math.sin(math.radians(45) / 2) * diam[obj_id]  # |(dR - I) R p|, |p| <= diam
+        assert np.all(np.isfinite(add0)) and np.all(add0 > 0), obj_id
+        assert np.all(add0 <= diam[obj_id] * cfg.train.perturb_trans_frac_max + chord + 1e-6)
+        for stage in ("iter 1", "iter 2"):  # identity update: the pose does not move
+            np.testing.assert_allclose(still["errors"][stage][obj_id]["add"], add0, atol=1e-6)
+        # the same seed perturbs the same way whatever MARN does
+        np.testing.assert_allclose(moved["errors"]["perturbed GT"][obj_id]["add"], add0)
+        changed |= not np.allclose(moved["errors"]["iter 2"][obj_id]["add"], add0, atol=1e-5)
+    assert seen == n_inst > 0 and changed
+
+
 def test_cli_errors_name_the_folder(tmp_path, capsys):
     missing = tmp_path / "no_such_run"
     with pytest.raises(SystemExit):
