@@ -4,6 +4,7 @@
 # is cut off keeps what it measured. jaxpose runs from source: PYTHONPATH holds the repo.
 #
 #   bash bench/gpu_session.sh fps     # renderer throughput, then bench/fps.py (+ stages)
+#   bash bench/gpu_session.sh fps-short   # PPN and full T=2, D=1, B=1/16, fp32/bf16 only
 #   bash bench/gpu_session.sh train   # a few minutes of configs/synthetic, eval, an overlay
 #   bash bench/gpu_session.sh torch   # the PyTorch baseline of the same nets, vs fps JSON
 set -uo pipefail
@@ -26,6 +27,13 @@ fps)
   timeout 120 $py bench/fps.py --batches 64 --iterations 0 2 --detections 1 --repeats 10 \
     --warmup 2 --out "$OUT/fps_gpu_b64.json" 2>&1 | grep -v "^Module\|^   " \
     | tee -a "$OUT/fps_log.txt"
+  ;;
+fps-short)
+  # the smallest useful table, for a session with little device time left
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+  timeout 300 $py bench/fps.py --batches 1 16 --iterations 0 2 --detections 1 --repeats 10 \
+    --warmup 2 --stages --out "$OUT/fps_gpu.json" 2>&1 | grep -v "^Module\|^   " \
+    | tee "$OUT/fps_log.txt"
   ;;
 train)
   run=/tmp/jaxpose-run
