@@ -14,6 +14,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from conftest import TINY_DATA, TINY_HW
 
@@ -153,6 +154,38 @@ def test_ref_loss_gradient_reaches_ppn_and_matches_finite_differences(step_setup
     fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
     print(f"directional derivative: analytic {analytic:.6g}, central differences {fd:.6g}")
     np.testing.assert_allclose(analytic, fd, rtol=0.05, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_marn_overfits_one_batch(step_setup):
+    """The refinement can learn: MARN trained on L_ref alone, one batch, one fixed perturbation
+    of its ground truth, reduces L_ref severalfold (on data/synthetic_tiny: 34 mm -> 7 mm in 40
+    Adam steps, 2 mm in 200). Slow (1.5 min); the default run covers the same code in one step."""
+    cfg, objects, batch, state, _ = step_setup
+    cfg = override(cfg, **{"train.marn_gt_fraction": 1.0, "train.train_iterations": 2})
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    variables = state.variables
+    key, lambdas = jax.random.PRNGKey(5), lambdas_for_epoch(cfg, 0)
+
+    def l_ref(marn_params):
+        v = {**variables, "marn": {**variables["marn"], "params": marn_params}}
+        return compute_losses(model, v, objects, batch, key, lambdas, train=False)[1][0]["L_ref"]
+
+    opt = optax.adam(1e-3)
+    params = variables["marn"]["params"]
+    opt_state = opt.init(params)
+
+    @jax.jit
+    def step(p, s):
+        loss, g = jax.value_and_grad(l_ref)(p)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, loss
+
+    first = None
+    for _ in range(40):
+        params, opt_state, loss = step(params, opt_state)
+        first = float(loss) if first is None else first
+    assert float(jax.jit(l_ref)(params)) < first / 3
 
 
 SHARDING_SCRIPT = textwrap.dedent(
