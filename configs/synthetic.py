@@ -4,8 +4,9 @@
 
 Generates `data/synthetic` (20 scenes x 25 images of the 8 built-in objects, 480 x 640) if it
 is missing, then trains PPN and MARN jointly with 2 refinement iterations. Full-size nets: meant
-for a GPU (about 10 minutes on one H100 give a PPN that detects and a MARN that improves on it);
-on a CPU use `configs/tiny`.
+for a GPU; on a CPU use `configs/tiny`. How long a run needs before PPN detects and MARN
+improves on it has not been measured yet (see bench/NOTES.md); check both with
+`python -m jaxpose.evaluate --checkpoint DIR` and `--init perturbed-gt`.
 """
 
 from jaxpose.config import Config
