@@ -84,22 +84,43 @@ def time_case(fn, args, warmup: int, repeats: int) -> dict[str, float]:
     }
 
 
+def bench_config(args, dtype: str, detections: int) -> Config:
+    """The paper-size default config at `args.width`, `dtype` and D = `detections` slots; the
+    confidence threshold is 0 so every slot is refined (the cost does not depend on weights)."""
+    return override(
+        Config(),
+        **{
+            "model.dtype": dtype,
+            "model.ppn_width": args.width,
+            "model.marn_width": args.width,
+            "pipeline.max_detections": detections,
+            "pipeline.conf_threshold": 0.0,
+        },
+    )
+
+
+def make_row(case: str, iterations: int, detections: int, batch: int, dtype: str, r: dict):
+    """A table / JSON row from `time_case`'s timings of one call on `batch` frames."""
+    return {
+        "case": case,
+        "iterations": iterations,
+        "detections": detections,
+        "batch": batch,
+        "dtype": dtype,
+        **r,
+        "ms_per_frame": 1e3 * r["median_s"] / batch,
+        "fps": batch / r["median_s"],
+        "gflops_per_frame": (r["flops"] / batch / 1e9) if r["flops"] else None,
+    }
+
+
 def run(args) -> list[dict]:
     rows = []
     objects = builtin_objects(num_points=1000)
     key = jax.random.PRNGKey(0)
     for dtype in args.dtypes:
         for detections in args.detections:
-            cfg = override(
-                Config(),
-                **{
-                    "model.dtype": dtype,
-                    "model.ppn_width": args.width,
-                    "model.marn_width": args.width,
-                    "pipeline.max_detections": detections,
-                    "pipeline.conf_threshold": 0.0,
-                },
-            )
+            cfg = bench_config(args, dtype, detections)
             model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
             variables = model.init(key)
             for iterations in args.iterations:
@@ -121,17 +142,10 @@ def run(args) -> list[dict]:
                     except Exception as e:  # e.g. out of memory at a large batch: record it
                         print(f"  failed: {dtype} D={detections} T={iterations} B={batch}: {e}")
                         continue
-                    row = {
-                        "case": "PPN" if iterations == 0 else f"full T={iterations}",
-                        "iterations": iterations,
-                        "detections": detections if iterations else 0,
-                        "batch": batch,
-                        "dtype": dtype,
-                        **r,
-                        "ms_per_frame": 1e3 * r["median_s"] / batch,
-                        "fps": batch / r["median_s"],
-                        "gflops_per_frame": (r["flops"] / batch / 1e9) if r["flops"] else None,
-                    }
+                    case = "PPN" if iterations == 0 else f"full T={iterations}"
+                    row = make_row(
+                        case, iterations, detections if iterations else 0, batch, dtype, r
+                    )
                     rows.append(row)
                     add_loop_flops(rows)
                     print(format_row(row), flush=True)
@@ -142,22 +156,13 @@ def run(args) -> list[dict]:
 
 def stage_rows(args, objects, dtype: str) -> list[dict]:
     """Time the stages of one refinement iteration alone: render, real crop, MARN."""
-    from jaxpose import crops
-    from jaxpose.pipeline import _apply
+    from jaxpose.pipeline import _apply, real_crops
     from renderers import render
 
     rows = []
     key = jax.random.PRNGKey(1)
     for detections in args.detections:
-        cfg = override(
-            Config(),
-            **{
-                "model.dtype": dtype,
-                "model.ppn_width": args.width,
-                "model.marn_width": args.width,
-                "pipeline.max_detections": detections,
-            },
-        )
+        cfg = bench_config(args, dtype, detections)
         model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
         marn_vars = model.init(key)["marn"]
         size = cfg.pipeline.crop_size
@@ -178,13 +183,8 @@ def stage_rows(args, objects, dtype: str) -> list[dict]:
             def f_render(R, t, K_crop, idx=idx, meshes=meshes, size=size):
                 return render(meshes, idx, R, t, K_crop, height=size, width=size).rgb
 
-            def f_crop(images, K, Rb, tb, bmin=bmin, bmax=bmax, size=size):
-                def per_slot(R_s, t_s, bmin_s, bmax_s):
-                    return crops.real_crop(
-                        images, K, R_s, t_s, bmin_s, bmax_s, (size, size), 10.0, 1.0
-                    )
-
-                return jax.vmap(per_slot, in_axes=1, out_axes=1)(Rb, tb, bmin, bmax)[0]
+            def f_crop(images, K, Rb, tb, bmin=bmin, bmax=bmax, cfg=cfg):
+                return real_crops(images, K, Rb, tb, bmin, bmax, cfg)[0]
 
             def f_marn(v, a, b, model=model):
                 return _apply(model.marn, v, a, b, train=False)[0]
@@ -200,17 +200,7 @@ def stage_rows(args, objects, dtype: str) -> list[dict]:
                 except Exception as e:  # record and go on
                     print(f"  failed: stage {name} D={detections} B={batch}: {e}")
                     continue
-                row = {
-                    "case": f"stage {name}",
-                    "iterations": 1,
-                    "detections": detections,
-                    "batch": batch,
-                    "dtype": dtype,
-                    **r,
-                    "ms_per_frame": 1e3 * r["median_s"] / batch,
-                    "fps": batch / r["median_s"],
-                    "gflops_per_frame": (r["flops"] / batch / 1e9) if r["flops"] else None,
-                }
+                row = make_row(f"stage {name}", 1, detections, batch, dtype, r)
                 rows.append(row)
                 print(format_row(row), flush=True)
     return rows

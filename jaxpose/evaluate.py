@@ -285,21 +285,13 @@ def evaluate_dataset(
 
 @functools.cache
 def _jitted_perturb_and_refine(model: PoseModel, iterations: int):
-    from jaxpose.data.targets import perturb_pose
     from jaxpose.pipeline import refine
-
-    t_cfg = model.cfg.train
+    from jaxpose.train import training_perturbation
 
     @jax.jit
     def run(marn_vars, objects, image, K, R, t, obj_idx, key):
-        R0, t0 = perturb_pose(
-            key,
-            R,
-            t,
-            objects.meshes.diameter[obj_idx],
-            rot_range_deg=(t_cfg.perturb_rot_deg_min, t_cfg.perturb_rot_deg_max),
-            trans_range_frac=(0.0, t_cfg.perturb_trans_frac_max),
-        )
+        diameter = objects.meshes.diameter[obj_idx]
+        R0, t0 = training_perturbation(key, R, t, diameter, model.cfg)
         return refine(model, marn_vars, objects, image, K, R0, t0, obj_idx, iterations)
 
     return run

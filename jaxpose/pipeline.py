@@ -206,6 +206,35 @@ class Refinement:
     marn_variables: Any
 
 
+def real_crops(
+    images: jax.Array,
+    K: jax.Array,
+    R: jax.Array,
+    t: jax.Array,
+    bbox_min: jax.Array,
+    bbox_max: jax.Array,
+    cfg: Config,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The box-masked real crops of D poses per image, flattened to N = B * D.
+
+    images (B, H, W, 3), K (B, 3, 3), R (B, D, 3, 3), t (B, D, 3), bbox_min / bbox_max
+    (B, D, 3) -> crops (N, S, S, 3), K_crop (N, 3, 3), in_view (N,). The D crops of an image
+    share that image (a vmap over slots, no copy per instance).
+    """
+    p = cfg.pipeline
+    size = p.crop_size
+    b, d = R.shape[:2]
+
+    def per_slot(R_s, t_s, bmin_s, bmax_s):
+        return crops.real_crop(
+            images, K, R_s, t_s, bmin_s, bmax_s, (size, size), p.epsilon_px, p.mask_softness_px
+        )
+
+    crop, K_crop, ok = jax.vmap(per_slot, in_axes=1, out_axes=1)(R, t, bbox_min, bbox_max)
+    n = b * d
+    return crop.reshape(n, size, size, 3), K_crop.reshape(n, 3, 3), ok.reshape(n)
+
+
 def refine(
     model: PoseModel,
     marn_variables: Any,
@@ -236,21 +265,11 @@ def refine(
     bbox_max = meshes.bbox_max[obj_idx]
     K_inst = jnp.broadcast_to(K[:, None], (b, d, 3, 3))
 
-    # Real crops of all D instances of an image share that image (no copy per instance).
-    def cut(R, t):
-        def per_slot(R_s, t_s, bmin_s, bmax_s):
-            return crops.real_crop(
-                images, K, R_s, t_s, bmin_s, bmax_s, (size, size), p.epsilon_px, p.mask_softness_px
-            )
-
-        crop, K_crop, ok = jax.vmap(per_slot, in_axes=1, out_axes=1)(R, t, bbox_min, bbox_max)
-        return crop.reshape(n, size, size, 3), K_crop.reshape(n, 3, 3), ok.reshape(n)
-
     def step(carry, _):
         R, t, variables = carry  # R (B, D, 3, 3), t (B, D, 3)
         if p.stop_gradient_iterations:
             R, t = jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)
-        real, K_crop, in_view = cut(R, t)
+        real, K_crop, in_view = real_crops(images, K, R, t, bbox_min, bbox_max, cfg)
         rendered = render(
             meshes,
             flat_idx,

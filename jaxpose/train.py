@@ -129,6 +129,21 @@ def ppn_pose_at_cells(
     return R, t
 
 
+def training_perturbation(
+    key: jax.Array, R: jax.Array, t: jax.Array, diameter_m: jax.Array, cfg: Config
+) -> tuple[jax.Array, jax.Array]:
+    """Ground-truth poses perturbed as MARN's training inputs are (`train.perturb_*`)."""
+    t_cfg = cfg.train
+    return perturb_pose(
+        key,
+        R,
+        t,
+        diameter_m,
+        rot_range_deg=(t_cfg.perturb_rot_deg_min, t_cfg.perturb_rot_deg_max),
+        trans_range_frac=(0.0, t_cfg.perturb_trans_frac_max),
+    )
+
+
 def compute_losses(
     model: PoseModel,
     variables: Any,
@@ -169,14 +184,7 @@ def compute_losses(
 
     k_perturb, k_mix = jax.random.split(key)
     t_cfg = cfg.train
-    R_pert, t_pert = perturb_pose(
-        k_perturb,
-        R_gt,
-        t_gt,
-        diameter,
-        rot_range_deg=(t_cfg.perturb_rot_deg_min, t_cfg.perturb_rot_deg_max),
-        trans_range_frac=(0.0, t_cfg.perturb_trans_frac_max),
-    )
+    R_pert, t_pert = training_perturbation(k_perturb, R_gt, t_gt, diameter, cfg)
     use_gt = jax.random.bernoulli(k_mix, t_cfg.marn_gt_fraction, obj_idx.shape)
     R0 = jnp.where(use_gt[..., None, None], jax.lax.stop_gradient(R_pert), R_ppn)
     t0 = jnp.where(use_gt[..., None], jax.lax.stop_gradient(t_pert), t_ppn)
