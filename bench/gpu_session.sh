@@ -5,6 +5,7 @@
 #
 #   bash bench/gpu_session.sh fps     # renderer throughput, then bench/fps.py (+ stages)
 #   bash bench/gpu_session.sh fps-short   # PPN and full T=2, D=1, B=1/16, fp32/bf16 only
+#   bash bench/gpu_session.sh fps-min     # PPN, full T=2/4, D=1, B=1/16, fp32, + stages
 #   bash bench/gpu_session.sh train   # a few minutes of configs/synthetic, eval, an overlay
 #   bash bench/gpu_session.sh torch   # the PyTorch baseline of the same nets, vs fps JSON
 set -uo pipefail
@@ -14,7 +15,7 @@ export PYTHONUNBUFFERED=1
 export PYTHONPATH=${PYTHONPATH:-}:$PWD
 py=${PYTHON:-python3}
 
-case "${1:?fps | train | torch}" in
+case "${1:?fps | fps-short | fps-min | train | torch}" in
 fps)
   nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv \
     | tee "$OUT/gpu.txt"
@@ -34,6 +35,13 @@ fps-short)
   timeout 300 $py bench/fps.py --batches 1 16 --iterations 0 2 --detections 1 --repeats 10 \
     --warmup 2 --stages --out "$OUT/fps_gpu.json" 2>&1 | grep -v "^Module\|^   " \
     | tee "$OUT/fps_log.txt"
+  ;;
+fps-min)
+  # for a session with a few minutes of device time: float32, D = 1, PPN and T = 2 / 4, stages
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+  timeout ${FPS_SECONDS:-240} $py bench/fps.py --batches 1 16 --dtypes float32 \
+    --iterations 0 2 4 --detections 1 --repeats 10 --warmup 2 --stages \
+    --out "$OUT/fps_gpu.json" 2>&1 | grep -v "^Module\|^   " | tee "$OUT/fps_log.txt"
   ;;
 train)
   run=/tmp/jaxpose-run

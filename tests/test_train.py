@@ -188,6 +188,15 @@ def test_marn_overfits_one_batch(step_setup):
     assert float(jax.jit(l_ref)(params)) < first / 3
 
 
+# 4 simulated devices on a 2-core machine: one device's thread can wait minutes for a core
+# while the others sit in a collective, so the CPU collectives' 40 s default timeouts (after
+# which XLA aborts the process) are raised well past any plausible stall.
+SHARDING_XLA_FLAGS = (
+    "--xla_force_host_platform_device_count=4"
+    " --xla_cpu_collective_timeout_seconds=900"
+    " --xla_cpu_collective_call_terminate_timeout_seconds=900"
+)
+
 SHARDING_SCRIPT = textwrap.dedent(
     """
     import json, sys
@@ -241,7 +250,7 @@ def test_sharded_step_matches_one_device(tiny_dataset_root):
     script = SHARDING_SCRIPT.format(tests=str(REPO / "tests"), root=str(tiny_dataset_root))
     proc = subprocess.run(
         [sys.executable, "-c", script],
-        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
+        env=_env(XLA_FLAGS=SHARDING_XLA_FLAGS),
         capture_output=True,
         text=True,
         timeout=900,
