@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import json
+import os
 import shutil
 import sys
 import time
@@ -309,8 +311,57 @@ def lambdas_for_epoch(cfg: Config, epoch: int) -> np.ndarray:
     return np.array([cfg.loss.lambda_obj, cfg.loss.lambda_noobj], np.float32)
 
 
+CHECKSUMS = "sha256.json"
+
+
+def file_checksums(folder: Path) -> dict[str, str]:
+    """sha256 of every file under `folder` (but the manifest itself), by relative path."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and not p.name.startswith(CHECKSUMS):  # the manifest, its temporary
+            with open(p, "rb") as f:
+                out[p.relative_to(folder).as_posix()] = hashlib.file_digest(f, "sha256").hexdigest()
+    return out
+
+
+def write_checksums(folder: Path) -> None:
+    """The manifest of a finished step folder, written atomically (temporary file, rename)."""
+    tmp = folder / f"{CHECKSUMS}.tmp"
+    tmp.write_text(json.dumps(file_checksums(folder), indent=0))
+    os.replace(tmp, folder / CHECKSUMS)
+
+
+def verify_checksums(folder: Path) -> bool:
+    """Check a step folder against its manifest: False when it has none (a checkpoint of an older
+    jaxpose, or a run killed between orbax's commit and the manifest), RuntimeError naming the
+    first files that are missing or differ (orbax itself does not notice a flipped byte inside
+    a compressed chunk)."""
+    manifest = folder / CHECKSUMS
+    if not manifest.is_file():
+        return False
+    try:
+        want = json.loads(manifest.read_text())
+    except (OSError, ValueError) as e:
+        raise RuntimeError(
+            f"cannot restore checkpoint {folder}: corrupt or incomplete files "
+            f"({CHECKSUMS} unreadable: {e})"
+        ) from e
+    have = file_checksums(folder)
+    bad = [f"{k} missing" if k not in have else f"{k} differs" for k in sorted(want)
+           if have.get(k) != want[k]]  # fmt: skip
+    if bad:
+        raise RuntimeError(
+            f"cannot restore checkpoint {folder}: corrupt or incomplete files (sha256 check "
+            f"against {CHECKSUMS}: {len(bad)} of {len(want)} files: {', '.join(bad[:5])}"
+            + (", ..." if len(bad) > 5 else "")
+            + ")"
+        )
+    return True
+
+
 class CheckpointIO:
-    """orbax CheckpointManager: keep N, atomic (written to a temporary folder, then renamed)."""
+    """orbax CheckpointManager: keep N, atomic (written to a temporary folder, then renamed),
+    then a sha256 manifest of the step folder that `restore` checks."""
 
     def __init__(self, directory: Path, keep: int):
         opts = ocp.CheckpointManagerOptions(
@@ -330,19 +381,22 @@ class CheckpointIO:
             force=True,
         )
         self.manager.wait_until_finished()
+        write_checksums(Path(self.manager.directory) / str(step))
 
     def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict[str, Any]]:
         """The checkpoint of `step` in the structure and shapes of `like` (arrays or
         ShapeDtypeStructs). Errors name the step folder: FileNotFoundError for a step that is
         not there (listing those that are), ValueError for a checkpoint of another config
         (listing every path whose shape or presence differs) or one holding non-finite values,
-        RuntimeError for corrupt or incomplete files."""
+        RuntimeError for corrupt or incomplete files (sha256 manifest, then orbax's checks)."""
         folder = Path(self.manager.directory) / str(step)
         steps = sorted(self.manager.all_steps())
         if step not in steps:
             raise FileNotFoundError(
                 f"no checkpoint step {step} in {self.manager.directory} (steps: {steps or 'none'})"
             )
+        if not verify_checksums(folder):
+            print(f"note: checkpoint {folder} has no {CHECKSUMS}; restoring it unverified")
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
         try:
             stored = ocp.PyTreeCheckpointHandler().metadata(folder / "state").tree

@@ -658,7 +658,15 @@ def _garble_data(run):
             p.write_bytes(b.tobytes())
 
 
+def _flip_one_byte(run):
+    p = max((p for p in _state_files(run) if p.parent.name == "d"), key=lambda p: p.stat().st_size)
+    b = bytearray(p.read_bytes())
+    b[len(b) // 2] ^= 0x01
+    p.write_bytes(bytes(b))
+
+
 CORRUPTIONS = {
+    "one flipped byte": _flip_one_byte,
     "truncated data files": _truncate_data,
     "garbled data files": _garble_data,
     "garbled _METADATA": lambda r: (r / "checkpoints/2/state/_METADATA").write_text("{garbage"),
@@ -681,6 +689,27 @@ def test_corrupt_checkpoint_names_the_folder(run_copy, corruption):
         load_trained(run_copy)
     assert f"cannot restore checkpoint {folder}:" in str(e.value)
     assert "tensorstore_spec" not in str(e.value)  # the cause, not orbax's spec dump
+
+
+def test_checkpoint_manifest_names_the_files_and_is_optional(tiny_run, run_copy, capsys):
+    from jaxpose.train import CHECKSUMS, load_trained
+
+    folder = run_copy / "checkpoints" / "2"
+    manifest = json.loads((folder / CHECKSUMS).read_text())
+    assert {f"state/{p.relative_to(folder / 'state').as_posix()}" for p in _state_files(run_copy)
+            } <= set(manifest)  # fmt: skip
+    _flip_one_byte(run_copy)
+    match = r"sha256 check against .*: 1 of \d+ files: state/\S+/d/\S+ differs"
+    with pytest.raises(RuntimeError, match=match):
+        load_trained(run_copy)
+    shutil.rmtree(folder)  # intact, without a manifest (older jaxpose, or killed before it)
+    shutil.copytree(Path(tiny_run) / "checkpoints" / "2", folder)
+    (folder / CHECKSUMS).unlink()
+    load_trained(run_copy)
+    assert (
+        f"checkpoint {folder} has no {CHECKSUMS}; restoring it unverified"
+        in capsys.readouterr().out
+    )
 
 
 def test_checkpoint_with_non_finite_values(run_copy):
