@@ -1130,12 +1130,14 @@ def test_graft_lists_the_mismatching_keys():
 @pytest.mark.parametrize(
     "argv, match",
     [
-        (["--height", "0"], "error: height: expected >= 1, got 0"),
-        (["--scenes", "0"], "error: num_scenes: expected >= 1, got 0"),
-        (["--max-objects", "-1"], "error: max_objects: expected >= 1, got -1"),
-        (["--depth-range", "0", "1"], r"error: depth_range_m: expected 0 < min <= max"),
-        (["--depth-range", "2", "1"], r"error: depth_range_m: expected 0 < min <= max"),
+        (["--height", "0"], "error: --height: expected >= 1, got 0"),
+        (["--scenes", "0"], "error: --scenes: expected >= 1, got 0"),
+        (["--max-objects", "-1"], "error: --max-objects: expected >= 1, got -1"),
+        (["--depth-range", "0", "1"], r"error: --depth-range: expected 0 < min <= max"),
+        (["--depth-range", "2", "1"], r"error: --depth-range: expected 0 < min <= max"),
         (["--backgrounds", "nobg"], "error: background folder nobg does not exist"),
+        (["--test-scenes", "-2"], "error: --test-scenes: expected >= 0, got -2"),
+        (["--images-per-scene", "0"], "error: --images-per-scene: expected >= 1, got 0"),
     ],
 )
 def test_synthetic_cli_bad_arguments(tmp_path, argv, match):

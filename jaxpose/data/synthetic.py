@@ -356,6 +356,26 @@ def ensure_dataset(
     return path
 
 
+# the CLI flag of each SyntheticConfig field, so that the CLI's errors name what the user typed
+FLAG_OF_FIELD = {
+    "num_scenes": "--scenes",
+    "images_per_scene": "--images-per-scene",
+    "num_test_scenes": "--test-scenes",
+    "max_objects": "--max-objects",
+    "height": "--height",
+    "width": "--width",
+    "depth_range_m": "--depth-range",
+    "rgb_format": "--rgb-format",
+}
+
+
+def _cli_message(e: Exception) -> str:
+    """`e`'s message, with a leading SyntheticConfig field name replaced by its flag."""
+    msg = str(e)
+    field = msg.split(":", 1)[0]
+    return FLAG_OF_FIELD[field] + msg[len(field) :] if field in FLAG_OF_FIELD else msg
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(
         prog="python -m jaxpose.data.synthetic",
@@ -385,7 +405,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             progress=not a.no_progress,
         )  # fmt: skip
     except (ValueError, FileExistsError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
+        raise SystemExit(f"error: {_cli_message(e)}") from None
     print(f"synthetic dataset ready: {path}")
 
 
