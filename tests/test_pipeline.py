@@ -127,3 +127,55 @@ def test_refinement_gradient_matches_finite_differences(setup):
         e = jnp.zeros_like(t0).at[..., axis].set(h)
         fd = (loss(t0 + e) - loss(t0 - e)) / (2 * h)
         np.testing.assert_allclose(g[axis], float(fd), rtol=0.05, atol=2e-3)
+
+
+def test_render_at_ground_truth_overlays_the_real_crop(setup):
+    """The geometry MARN learns from, on the synthetic set's own annotations: for instances at
+    least 95 % visible, the render at the ground-truth pose through `real_crops`' K_crop covers
+    the pixels of the dataset's mask cut by the same `real_crops` (IoU >= 0.88 for these
+    100-250 px objects, where the edge pixels weigh), better than with K_crop's principal point
+    off by half a pixel either way (no half-pixel convention slip between cutting and
+    rendering), and half a diameter of shift along x breaks the overlay."""
+    from jaxpose.pipeline import real_crops
+    from renderers import render
+
+    cfg, ds, objects, _, _, _ = setup
+    size = cfg.pipeline.crop_size
+    meshes = objects.meshes
+    offsets = ((0.0, 0.0), (0.5, 0.0), (-0.5, 0.0), (0.0, 0.5), (0.0, -0.5))
+    ious, shifted = {o: [] for o in offsets}, []
+
+    def iou(a, b):
+        return (a & b).sum() / max((a | b).sum(), 1)
+
+    for i in range(len(ds)):
+        s = ds[i]
+        inst = s.instances
+        for n in np.flatnonzero(inst.visib_fract >= 0.95):
+            idx = jnp.asarray([ds.obj_index(int(inst.obj_id[n]))], jnp.int32)
+            mask_img = np.repeat(inst.mask_visib[n][None, ..., None], 3, -1).astype(np.float32)
+            R, t = jnp.asarray(inst.R[n][None]), jnp.asarray(inst.t[n][None])
+            crop, K_crop, ok = real_crops(
+                jnp.asarray(mask_img), jnp.asarray(s.K[None]), R[None], t[None],
+                meshes.bbox_min[idx][None], meshes.bbox_max[idx][None], cfg,
+            )  # fmt: skip
+            assert bool(ok[0])
+            cut = np.asarray(crop[0, ..., 0]) > 0.5
+
+            def drawn(t, K, idx=idx, R=R):
+                return np.asarray(render(meshes, idx, R, t, K, height=size, width=size).mask[0])
+
+            for dx, dy in offsets:
+                K = K_crop.at[:, 0, 2].add(dx).at[:, 1, 2].add(dy)
+                ious[(dx, dy)].append(iou(cut, drawn(t, K) > 0.5))
+            t_off = t + jnp.array([[0.5 * float(meshes.diameter[idx[0]]), 0.0, 0.0]])
+            shifted.append(iou(cut, drawn(t_off, K_crop) > 0.5))
+        if len(shifted) >= 4:
+            break
+    mean = {o: float(np.mean(v)) for o, v in ious.items()}
+    print(f"IoU at the ground truth {np.round(ious[(0.0, 0.0)], 3)}, mean by K_crop offset "
+          f"{mean}, half a diameter off {np.round(shifted, 3)}")  # fmt: skip
+    assert len(shifted) >= 4, "too few well-visible instances in the tiny dataset"
+    assert min(ious[(0.0, 0.0)]) >= 0.88, ious
+    assert all(mean[(0.0, 0.0)] > mean[o] for o in offsets[1:]), mean
+    assert max(shifted) < 0.5, shifted
