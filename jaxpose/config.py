@@ -109,6 +109,10 @@ class TrainConfig:
     grad_clip_norm: float = 10.0
     freeze_flow_epochs: int = 2  # FlowNetS frozen for the first epochs (paper)
     marn_gt_fraction: float = 0.5  # share of MARN inputs from perturbed GT; rest from PPN poses
+    # PPN poses outside the perturbation range below (rotation or translation error) are
+    # replaced by perturbed GT: early in training they are hundreds of mm off, beyond what one
+    # bounded update can fix, and their L_ref drowns the signal of the refinable inputs
+    marn_ppn_in_range_only: bool = True
     perturb_rot_deg_min: float = 5.0
     perturb_rot_deg_max: float = 45.0
     perturb_trans_frac_max: float = 1.0  # of the object diameter

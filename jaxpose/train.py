@@ -9,10 +9,13 @@ One step (paper, Sec. training): PPN on the 416 x 416 image gives the pose at ea
 responsible cell (L_pose, ADD or ADD-S form) and the confidence grid (L_conf, lambda weights
 5 / 0.5 until `loss.lambda_switch_epoch`, then 1 / 1). MARN starts from a mix of perturbed
 ground-truth poses (5-45 deg, 0-1 diameter; share `train.marn_gt_fraction`, no gradient) and
-PPN's own poses (gradient flows through the render and the crops into PPN), refines them
+PPN's own poses (gradient flows through the render and the crops into PPN; with
+`train.marn_ppn_in_range_only` only those within that perturbation range), refines them
 `train.train_iterations` times (L_ref on every iteration's pose, averaged), with L_orth on the
 attention maps. L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth, Adam with
 warm-up and cosine decay, gradient clipping, FlowNetS frozen for `train.freeze_flow_epochs`.
+The log also reports L_ref_input, the same loss on MARN's input poses (not trained on): while
+L_ref stays above it, the refinement makes poses worse.
 
 Randomness is `fold_in(PRNGKey(seed), step)` and the loader's position is checkpointed, so a
 resumed run repeats exactly the batches and keys of an uninterrupted one.
@@ -146,6 +149,48 @@ def training_perturbation(
     )
 
 
+def ppn_pose_in_range(
+    R: jax.Array,
+    t: jax.Array,
+    R_gt: jax.Array,
+    t_gt: jax.Array,
+    diameter_m: jax.Array,
+    cfg: Config,
+) -> jax.Array:
+    """Whether each pose is within MARN's training perturbation of the ground truth: rotation
+    error <= `train.perturb_rot_deg_max` and translation error <= `perturb_trans_frac_max`
+    diameters. R (..., 3, 3), t (..., 3), diameter (...) -> bool (...). Symmetric objects are
+    judged by plain rotation error too (conservative: a symmetric twin counts as out of range).
+    """
+    t_cfg = cfg.train
+    rot = geometry.rotation_error_deg(jax.lax.stop_gradient(R), R_gt)
+    trans = geometry.translation_error_m(jax.lax.stop_gradient(t), t_gt)
+    return (rot <= t_cfg.perturb_rot_deg_max) & (trans <= t_cfg.perturb_trans_frac_max * diameter_m)
+
+
+def marn_training_inputs(
+    key: jax.Array,
+    R_ppn: jax.Array,
+    t_ppn: jax.Array,
+    R_gt: jax.Array,
+    t_gt: jax.Array,
+    diameter_m: jax.Array,
+    cfg: Config,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The poses MARN refines in training, per instance (...): perturbed ground truth (no
+    gradient) with probability `train.marn_gt_fraction`, else PPN's pose (gradient into PPN),
+    which `train.marn_ppn_in_range_only` admits only within the perturbation range.
+    R (..., 3, 3), t (..., 3), diameter (...) -> R0, t0, use_gt bool (...)."""
+    k_perturb, k_mix = jax.random.split(key)
+    R_pert, t_pert = training_perturbation(k_perturb, R_gt, t_gt, diameter_m, cfg)
+    use_gt = jax.random.bernoulli(k_mix, cfg.train.marn_gt_fraction, R_gt.shape[:-2])
+    if cfg.train.marn_ppn_in_range_only:
+        use_gt = use_gt | ~ppn_pose_in_range(R_ppn, t_ppn, R_gt, t_gt, diameter_m, cfg)
+    R0 = jnp.where(use_gt[..., None, None], jax.lax.stop_gradient(R_pert), R_ppn)
+    t0 = jnp.where(use_gt[..., None], jax.lax.stop_gradient(t_pert), t_ppn)
+    return R0, t0, use_gt
+
+
 def compute_losses(
     model: PoseModel,
     variables: Any,
@@ -184,15 +229,10 @@ def compute_losses(
         lambda_noobj=lambdas[1],
     )
 
-    k_perturb, k_mix = jax.random.split(key)
-    t_cfg = cfg.train
-    R_pert, t_pert = training_perturbation(k_perturb, R_gt, t_gt, diameter, cfg)
-    use_gt = jax.random.bernoulli(k_mix, t_cfg.marn_gt_fraction, obj_idx.shape)
-    R0 = jnp.where(use_gt[..., None, None], jax.lax.stop_gradient(R_pert), R_ppn)
-    t0 = jnp.where(use_gt[..., None], jax.lax.stop_gradient(t_pert), t_ppn)
+    R0, t0, use_gt = marn_training_inputs(key, R_ppn, t_ppn, R_gt, t_gt, diameter, cfg)
     R0, t0, ok0 = sanitize_pose(R0, t0, cfg.pipeline.min_t_z_m)
 
-    iters = t_cfg.train_iterations
+    iters = cfg.train.train_iterations
     terms = {"pose": L_pose, "conf": L_conf}
     marn_vars = variables["marn"]
     if iters > 0:
@@ -219,10 +259,21 @@ def compute_losses(
         ]
         terms["ref"] = jnp.mean(jnp.stack(per_iter))
         terms["orth"] = losses.orth_loss(ref.attention, mask=jnp.broadcast_to(mask, (iters, n)))
+        # the same loss on MARN's input poses: L_ref below it means the refinement helps
+        ref_input = jax.lax.stop_gradient(
+            losses.ref_loss(
+                ref.R_iters[:, 0], ref.t_iters[:, 0], R_g, t_g, pts, sym, mask,
+                chunk_size=lc.sym_chunk,
+            )
+        )  # fmt: skip
     total, terms = losses.total_loss(
         terms, alpha=lc.alpha, beta=lc.beta, gamma=lc.gamma, kappa=lc.kappa
     )
     terms = {f"L_{k}": v for k, v in terms.items()}
+    if iters > 0:
+        terms["L_ref_input"] = ref_input  # a diagnostic, not part of L_total
+        # share of the valid MARN inputs that are PPN's poses (the rest: perturbed GT)
+        terms["marn_ppn_share"] = jnp.sum(~use_gt & valid) / jnp.maximum(jnp.sum(valid), 1)
     return total, (terms, {"ppn": ppn_vars, "marn": marn_vars})
 
 

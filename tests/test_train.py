@@ -30,7 +30,9 @@ from jaxpose.train import (
     lambdas_for_epoch,
     make_optimizer,
     make_train_step,
+    marn_training_inputs,
     params_of,
+    ppn_pose_in_range,
 )
 
 REPO = Path(__file__).resolve().parent.parent
@@ -76,9 +78,12 @@ def step_setup(tiny_dataset_root):
 def test_one_step_changes_parameters_and_reports_terms(step_setup):
     cfg, objects, batch, state, step = step_setup
     new, metrics = step(state, objects, batch, lambdas_for_epoch(cfg, 0), np.float32(1.0))
-    for k in ("L_pose", "L_conf", "L_ref", "L_orth", "L_total"):
+    for k in ("L_pose", "L_conf", "L_ref", "L_orth", "L_total", "L_ref_input"):
         assert np.isfinite(float(metrics[k])), k
     assert bool(metrics["finite"]) and float(metrics["L_total"]) > 0
+    # MARN's heads start near the identity update: the refined pose's loss is near its input's
+    np.testing.assert_allclose(float(metrics["L_ref"]), float(metrics["L_ref_input"]), rtol=0.2)
+    assert 0.0 <= float(metrics["marn_ppn_share"]) <= 1.0
     changed = jax.tree.map(
         lambda a, b: bool(jnp.any(a != b)), params_of(state.variables), params_of(new.variables)
     )
@@ -110,11 +115,12 @@ def test_frozen_flownet_and_nan_step_leave_parameters(step_setup):
 
 
 def test_ref_loss_gradient_reaches_ppn_and_matches_finite_differences(step_setup):
-    """L_ref of MARN fed PPN's poses (marn_gt_fraction 0): its gradient with respect to PPN's
-    parameters runs through the refinement (render, crops, MARN) and matches central
-    differences along a random direction of PPN's translation and rotation head biases."""
+    """L_ref of MARN fed PPN's poses (marn_gt_fraction 0, every PPN pose admitted however far
+    off): its gradient with respect to PPN's parameters runs through the refinement (render,
+    crops, MARN) and matches central differences along a random direction of PPN's
+    translation and rotation head biases."""
     cfg, objects, batch, state, _ = step_setup
-    cfg = override(cfg, **{"train.marn_gt_fraction": 0.0})
+    cfg = override(cfg, **{"train.marn_gt_fraction": 0.0, "train.marn_ppn_in_range_only": False})
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     # MARN's heads start at the exact identity update (no gradient through the render):
     # randomise them so the refined pose, and L_ref, depend on the rendered crop
@@ -154,6 +160,60 @@ def test_ref_loss_gradient_reaches_ppn_and_matches_finite_differences(step_setup
     fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
     print(f"directional derivative: analytic {analytic:.6g}, central differences {fd:.6g}")
     np.testing.assert_allclose(analytic, fd, rtol=0.05, atol=1e-4)
+
+
+def test_ppn_poses_enter_marn_training_only_within_the_perturbation_range():
+    """`ppn_pose_in_range` against a float64 scipy / numpy reference around both bounds, and
+    `marn_training_inputs` with and without the gate: which instances get PPN's pose, which
+    perturbed ground truth, and where the gradient flows."""
+    from scipy.spatial.transform import Rotation
+
+    cfg = load_config("configs/tiny")
+    rng = np.random.default_rng(0)
+    n = 400
+    R_gt = Rotation.random(n, random_state=1)
+    axis = rng.normal(size=(n, 3))
+    angle = rng.uniform(0, 90, n)
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    dR = Rotation.from_rotvec(axis * np.radians(angle)[:, None])
+    t_gt = rng.uniform(-0.2, 0.2, (n, 3)) + [0, 0, 1]
+    diameter = rng.uniform(0.05, 0.3, n)
+    offset = rng.normal(size=(n, 3))
+    dist = rng.uniform(0, 2, n) * diameter
+    offset *= (dist / np.linalg.norm(offset, axis=1))[:, None]
+    R, t = (dR * R_gt).as_matrix(), t_gt + offset
+    want = (angle <= 45.0) & (dist <= diameter)
+    clear = (np.abs(angle - 45.0) > 0.05) & (np.abs(dist - diameter) > 1e-5)  # float32 margin
+    args = (R, t, R_gt.as_matrix(), t_gt, diameter)
+    got = np.asarray(ppn_pose_in_range(*(jnp.asarray(x, jnp.float32) for x in args), cfg))
+    assert 0.2 < want.mean() < 0.8
+    np.testing.assert_array_equal(got[clear], want[clear])
+
+    # the inputs MARN gets: PPN's pose where admitted, else perturbed GT (no gradient)
+    R_p, t_p = jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32)
+    R_g, t_g = jnp.asarray(R_gt.as_matrix(), jnp.float32), jnp.asarray(t_gt, jnp.float32)
+    d = jnp.asarray(diameter, jnp.float32)
+    for gate, fraction in ((True, 0.0), (True, 0.5), (False, 0.0), (False, 1.0)):
+        c = override(cfg, **{"train.marn_gt_fraction": fraction,
+                             "train.marn_ppn_in_range_only": gate})  # fmt: skip
+        R0, t0, use_gt = marn_training_inputs(jax.random.PRNGKey(3), R_p, t_p, R_g, t_g, d, c)
+        use_gt = np.asarray(use_gt)
+        if fraction == 0.0:
+            np.testing.assert_array_equal(use_gt[clear], ~want[clear] if gate else False)
+        elif fraction == 1.0:
+            assert use_gt.all()
+        else:
+            assert use_gt[~want & clear].all() and 0.3 < use_gt[want].mean() < 0.7
+        np.testing.assert_array_equal(np.asarray(R0)[~use_gt], R[~use_gt].astype(np.float32))
+        np.testing.assert_array_equal(np.asarray(t0)[~use_gt], t[~use_gt].astype(np.float32))
+        if use_gt.any():  # perturbed GT stays in the range that admits PPN poses
+            assert np.asarray(ppn_pose_in_range(R0, t0, R_g, t_g, d, c))[use_gt].mean() > 0.99
+    # the gradient reaches PPN's poses only where they are used (all admitted ones here)
+    c = override(cfg, **{"train.marn_gt_fraction": 0.0})
+    g = jax.grad(lambda t: jnp.sum(marn_training_inputs(jax.random.PRNGKey(3), R_p, t, R_g, t_g,
+                                                        d, c)[1]))(t_p)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(g)[clear], np.where(want, 1.0, 0.0)[clear, None]
+                                  * np.ones((1, 3)))  # fmt: skip
 
 
 @pytest.mark.slow
