@@ -162,14 +162,20 @@ def test_render_at_ground_truth_overlays_the_real_crop(setup):
             assert bool(ok[0])
             cut = np.asarray(crop[0, ..., 0]) > 0.5
 
-            def drawn(t, K, idx=idx, R=R):
-                return np.asarray(render(meshes, idx, R, t, K, height=size, width=size).mask[0])
-
-            for dx, dy in offsets:
-                K = K_crop.at[:, 0, 2].add(dx).at[:, 1, 2].add(dy)
-                ious[(dx, dy)].append(iou(cut, drawn(t, K) > 0.5))
+            # one render call: the principal-point offsets, then the pose half a diameter off
+            Ks = jnp.concatenate(
+                [K_crop.at[:, 0, 2].add(dx).at[:, 1, 2].add(dy) for dx, dy in offsets] + [K_crop]
+            )
             t_off = t + jnp.array([[0.5 * float(meshes.diameter[idx[0]]), 0.0, 0.0]])
-            shifted.append(iou(cut, drawn(t_off, K_crop) > 0.5))
+            ts = jnp.concatenate([jnp.repeat(t, len(offsets), 0), t_off])
+            k = len(offsets) + 1
+            masks = render(
+                meshes, jnp.repeat(idx, k), jnp.repeat(R, k, 0), ts, Ks, height=size, width=size
+            ).mask
+            masks = np.asarray(masks) > 0.5
+            for o, m in zip(offsets, masks[:-1], strict=True):
+                ious[o].append(iou(cut, m))
+            shifted.append(iou(cut, masks[-1]))
         if len(shifted) >= 4:
             break
     mean = {o: float(np.mean(v)) for o, v in ious.items()}
