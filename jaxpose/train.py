@@ -432,7 +432,8 @@ class CheckpointIO:
             force=True,
         )
         self.manager.wait_until_finished()
-        write_checksums(Path(self.manager.directory) / str(step))
+        if jax.process_index() == 0:  # one writer of the manifest on a multi-host run
+            write_checksums(Path(self.manager.directory) / str(step))
 
     def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict[str, Any]]:
         """The checkpoint of `step` in the structure and shapes of `like` (arrays or
