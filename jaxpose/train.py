@@ -243,8 +243,8 @@ def compute_losses(
         pts = points.reshape(n, *points.shape[2:])
         sym = symmetric.reshape(n)
         R_g, t_g = R_gt.reshape(n, 3, 3), t_gt.reshape(n, 3)
-        # L_ref on every iteration's pose (deep supervision of the unrolled scan), averaged
-        per_iter = [
+        # L_ref of every stage's pose: index 0 is MARN's input, 1..T the refined poses
+        per_stage = [
             losses.ref_loss(
                 ref.R_iters[:, k],
                 ref.t_iters[:, k],
@@ -255,25 +255,23 @@ def compute_losses(
                 mask,
                 chunk_size=lc.sym_chunk,
             )
-            for k in range(1, iters + 1)
+            for k in range(iters + 1)
         ]
-        terms["ref"] = jnp.mean(jnp.stack(per_iter))
+        # deep supervision of the unrolled scan: the refined poses' L_ref, averaged
+        terms["ref"] = jnp.mean(jnp.stack(per_stage[1:]))
         terms["orth"] = losses.orth_loss(ref.attention, mask=jnp.broadcast_to(mask, (iters, n)))
-        # the same loss on MARN's input poses: L_ref below it means the refinement helps
-        ref_input = jax.lax.stop_gradient(
-            losses.ref_loss(
-                ref.R_iters[:, 0], ref.t_iters[:, 0], R_g, t_g, pts, sym, mask,
-                chunk_size=lc.sym_chunk,
-            )
-        )  # fmt: skip
+        diagnostics = {  # not part of L_total
+            # the same loss on MARN's input poses: L_ref below it means the refinement helps
+            "L_ref_input": jax.lax.stop_gradient(per_stage[0]),
+            # share of the valid MARN inputs that are PPN's poses (the rest: perturbed GT)
+            "marn_ppn_share": jnp.sum(~use_gt & valid) / jnp.maximum(jnp.sum(valid), 1),
+        }
+    else:
+        diagnostics = {}
     total, terms = losses.total_loss(
         terms, alpha=lc.alpha, beta=lc.beta, gamma=lc.gamma, kappa=lc.kappa
     )
-    terms = {f"L_{k}": v for k, v in terms.items()}
-    if iters > 0:
-        terms["L_ref_input"] = ref_input  # a diagnostic, not part of L_total
-        # share of the valid MARN inputs that are PPN's poses (the rest: perturbed GT)
-        terms["marn_ppn_share"] = jnp.sum(~use_gt & valid) / jnp.maximum(jnp.sum(valid), 1)
+    terms = {f"L_{k}": v for k, v in terms.items()} | diagnostics
     return total, (terms, {"ppn": ppn_vars, "marn": marn_vars})
 
 
