@@ -1,4 +1,4 @@
-"""MARN input crops: projected-box mask and a fixed window on the projected object centre.
+"""MARN input crops: projected-box mask and a window on the projected object centre.
 
 Paper, "Input Crops": the real image is *masked* (not cropped) by the axis-aligned box of the
 object's projected 3D bounding box at the current pose, padded by epsilon = 10 px per side;
@@ -11,6 +11,14 @@ on ``c`` when its middle, crop coordinates ((W_c - 1) / 2, (H_c - 1) / 2), falls
 at ``top_left_xy + (j, i)`` (bilinear, zeros outside the image, differentiable in the position).
 Then ``K_crop = intrinsics_for_crop(K, top_left_xy)`` (principal point minus the top-left
 corner) projects a point to crop coordinates ``uv - top_left_xy``.
+
+Zoom-in crops (DeepIM style, ``zoom > 0``): the window's side in image pixels is ``zoom`` times
+the larger side of the projected 3D box (unpadded) at the current pose, and it is resampled to
+the crop size, so objects of any size and distance fill the crop. With ``scale = crop_w /
+side`` crop pixel (i, j) is the image sampled at ``top_left_xy + (j, i) / scale``,
+``top_left_xy = c - ((W_c - 1) / 2, (H_c - 1) / 2) / scale``, and ``K_crop = diag(scale, scale,
+1) intrinsics_for_crop(K, top_left_xy)``; ``scale = K_crop[0, 0] / K[0, 0]``. ``zoom = 0`` is the
+paper's fixed native-resolution window (scale 1).
 
 Mask softness: ``softness_px = 0`` is the paper's hard box (inside, edges included, = 1). With
 ``softness_px = s > 0`` each edge is a logistic ramp ``sigmoid(distance_inside / s)`` (0.5 on the
@@ -93,25 +101,44 @@ def _check_crop_hw(crop_hw) -> tuple[int, int]:
     return int(crop_hw[0]), int(crop_hw[1])
 
 
-def _top_left(center_px: jnp.ndarray, crop_hw: tuple[int, int]) -> jnp.ndarray:
+def _top_left(center_px: jnp.ndarray, crop_hw: tuple[int, int], scale: jnp.ndarray):
     half = jnp.array([(crop_hw[1] - 1) / 2.0, (crop_hw[0] - 1) / 2.0], jnp.float32)
     center = center_px.astype(jnp.float32)
     center = jnp.where(jnp.isfinite(center), center, 0.0)
     center = jnp.clip(center, -_MAX_ABS_PX, _MAX_ABS_PX)
-    return center - half[None, :]
+    return center - half[None, :] / scale[:, None]
+
+
+def zoom_scale(
+    uv_corners: jnp.ndarray, crop_w: int, zoom: float, image_hw: tuple[int, int]
+) -> jnp.ndarray:
+    """Crop pixels per image pixel of a zoom-in window (module docstring).
+
+    uv_corners (B, 8, 2) projected box corners -> scale (B,) float32. The window side is
+    ``zoom`` x the larger side of their axis-aligned box, kept between 8 px and 4 x the larger
+    image side, so degenerate or huge projections give a finite scale.
+    """
+    uv = jnp.clip(uv_corners.astype(jnp.float32), -_MAX_ABS_PX, _MAX_ABS_PX)
+    extent = jnp.max(jnp.max(uv, axis=-2) - jnp.min(uv, axis=-2), axis=-1)
+    side = jnp.clip(zoom * extent, 8.0, 4.0 * max(image_hw))
+    side = jnp.where(jnp.isfinite(side), side, 4.0 * max(image_hw))
+    return crop_w / side
 
 
 def crop_window(
     image: jnp.ndarray,
     center_px: jnp.ndarray,
     crop_hw: tuple[int, int] = (256, 256),
+    scale: jnp.ndarray | None = None,
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Cuts a fixed-size window centred on a sub-pixel position (zeros outside the image).
+    """Cuts a window centred on a sub-pixel position (zeros outside the image).
 
     Args:
       image: (B, H, W, C) float.
       center_px: (B, 2) float (x, y) pixels; the gradient flows into it.
       crop_hw: static (height, width) of the window.
+      scale: (B,) crop pixels per image pixel (None: 1, the native resolution); the window
+        covers crop_hw / scale image pixels, sampled bilinearly.
 
     Returns:
       crop (B, crop_h, crop_w, C) of image's dtype; top_left_xy (B, 2) float32, the image
@@ -122,9 +149,17 @@ def crop_window(
         raise ValueError(f"image must be (B, H, W, C), got shape {image.shape}")
     if center_px.shape != (image.shape[0], 2):
         raise ValueError(f"center_px must be (B, 2) = ({image.shape[0]}, 2), got {center_px.shape}")
-    top_left = _top_left(center_px, (crop_h, crop_w))
-    coords = pixel_grid(image.shape[0], crop_h, crop_w) + top_left[:, None, None, :]
+    if scale is None:
+        scale = jnp.ones((image.shape[0],), jnp.float32)
+    top_left = _top_left(center_px, (crop_h, crop_w), scale)
+    coords = _sample_positions(top_left, scale, crop_h, crop_w)
     return bilinear_sample(image, coords, padding="zeros"), top_left
+
+
+def _sample_positions(top_left, scale, crop_h: int, crop_w: int) -> jnp.ndarray:
+    """Image (x, y) of every crop pixel: (B, crop_h, crop_w, 2)."""
+    grid = pixel_grid(top_left.shape[0], crop_h, crop_w)
+    return grid / scale[:, None, None, None] + top_left[:, None, None, :]
 
 
 def real_crop(
@@ -137,6 +172,7 @@ def real_crop(
     crop_hw: tuple[int, int] = (256, 256),
     epsilon_px: float = 10.0,
     softness_px: float = 0.0,
+    zoom: float = 0.0,
 ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The real-image MARN input: box-masked image, window on the projected object centre.
 
@@ -152,6 +188,8 @@ def real_crop(
       crop_hw: static (height, width) of the crop (paper: 256 x 256).
       epsilon_px: box padding per side in pixels (paper: 10).
       softness_px: mask edge softness (module docstring); 0 is the paper's hard mask.
+      zoom: 0 for the paper's native-resolution window; > 0 for a zoom-in window of ``zoom`` x
+        the projected box's larger side (module docstring).
 
     Returns:
       crop (B, crop_h, crop_w, 3) float32, zeros outside the image and outside the mask;
@@ -179,9 +217,13 @@ def real_crop(
     uv, corner_valid = geometry.project_box(K, R, t, corners)
     center_px, t_z_m = geometry.center_from_translation(t, K)
 
-    crop, top_left = crop_window(image, center_px, (crop_h, crop_w))
+    if zoom > 0:
+        scale = zoom_scale(uv, crop_w, zoom, (height, width))
+    else:
+        scale = jnp.ones((b,), jnp.float32)
+    crop, top_left = crop_window(image, center_px, (crop_h, crop_w), scale)
     box = padded_box(uv, epsilon_px)
-    coords = pixel_grid(b, crop_h, crop_w) + top_left[:, None, None, :]
+    coords = _sample_positions(top_left, scale, crop_h, crop_w)
     mask = _mask_at(box, coords[..., 0], coords[..., 1], softness_px)
     crop = crop * mask[..., None].astype(crop.dtype)
 
@@ -190,4 +232,5 @@ def real_crop(
     )
     valid = jnp.all(corner_valid, axis=-1) & (t_z_m > 0) & overlaps
     K_crop = geometry.intrinsics_for_crop(K, top_left)
+    K_crop = K_crop * jnp.stack([scale, scale, jnp.ones_like(scale)], axis=-1)[..., None]
     return crop, K_crop, valid

@@ -204,3 +204,42 @@ def test_bad_inputs_raise():
         )
     with pytest.raises(ValueError, match="uv_corners"):
         box_mask(jnp.zeros((8,)), 4, 4)
+
+
+def test_zoom_crop_window_scale_and_alignment():
+    """Zoom-in crops: the window is `zoom` x the projected box's larger side resampled to the
+    crop, K_crop carries the scale (numpy reference), and crop pixels sample the image where
+    K_crop and K project the same 3D points."""
+    b, s, zoom = 2, 32, 1.5
+    img = _image(b=b, h=120, w=160)
+    K = np.array([[200.0, 0.0, 80.0], [0.0, 190.0, 60.0], [0.0, 0.0, 1.0]], np.float32)
+    R, t = _pose(b)
+    bbox_min = np.full((b, 3), -0.03, np.float32)
+    bbox_max = np.full((b, 3), 0.03, np.float32)
+    crop, K_crop, valid = real_crop(
+        jnp.asarray(img), jnp.asarray(K), R, t, bbox_min, bbox_max, (s, s), 10.0, 0.0, zoom
+    )
+    assert np.asarray(valid).all()
+    corners = np.asarray(geometry.box_corners(bbox_min, bbox_max), np.float64)
+    for n in range(b):
+        x = corners[n] @ np.asarray(R[n], np.float64).T + np.asarray(t[n], np.float64)
+        uv = (x @ K.T.astype(np.float64))[:, :2] / x[:, 2:]
+        side = zoom * (uv.max(0) - uv.min(0)).max()
+        scale = s / side
+        c = K.astype(np.float64) @ np.asarray(t[n], np.float64)
+        c = c[:2] / c[2]
+        top_left = c - (s - 1) / 2 / scale
+        shift = np.zeros((3, 3))
+        shift[:2, 2] = top_left
+        K_ref = np.diag([scale, scale, 1.0]) @ (K - shift)
+        np.testing.assert_allclose(np.asarray(K_crop[n]), K_ref, rtol=1e-4, atol=1e-3)
+        # crop pixel (i, j) is the image at top_left + (j, i) / scale (bilinear; the padded box
+        # covers these inner pixels, so the mask is 1)
+        for i, j in ((s // 2, s // 2), (s // 2 - 5, s // 2 + 3), (s // 2 + 4, s // 2 - 6)):
+            u, v = top_left + np.array([j, i]) / scale
+            np.testing.assert_allclose(
+                np.asarray(crop[n, i, j]), _np_bilinear(img[n], u, v), atol=2e-3
+            )
+    # zoom 0 is the native window: scale 1, the fixed crop of before
+    _, K_fixed, _ = real_crop(jnp.asarray(img), jnp.asarray(K), R, t, bbox_min, bbox_max, (s, s))
+    np.testing.assert_allclose(np.asarray(K_fixed[:, 0, 0]), K[0, 0])
