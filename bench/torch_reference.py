@@ -58,6 +58,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from jaxpose.models.marn import pose_block_sizes  # noqa: E402
 from tests.torch_reference import (  # noqa: E402
     TorchFlowNetS,
     TorchResNet18,
@@ -331,7 +332,7 @@ class TorchResidualPoseBlock(nn.Module):
 class TorchMARN(nn.Module):
     """MARN variant 4. render, image (B, 3, H, W) [0, 1] -> dict as jaxpose's MARN (NHWC maps).
 
-    dq (B, 4), dc_px (B, 2), dt_z_m (B,), attention (B, H, W, N), flow (B, H, W, 2); float32.
+    dq (B, 4), dc_px (B, 2), dz (B,), attention (B, H, W, N), flow (B, H, W, 2); float32.
     """
 
     def __init__(
@@ -341,20 +342,19 @@ class TorchMARN(nn.Module):
         num_attention_maps: int = 8,
         crop_hw: tuple[int, int] = (256, 256),
         dc_scale_px: float = 10.0,
-        dt_z_scale_m: float = 0.05,
+        dz_scale: float = 0.05,
         flow_feature_scale: float = 1.0 / 20.0,
         embed_kernel: int = 3,
         compute_dtype=torch.float32,
     ):
         super().__init__()
-        self.dc_scale_px, self.dt_z_scale_m = dc_scale_px, dt_z_scale_m
+        self.dc_scale_px, self.dz_scale = dc_scale_px, dz_scale
         self.flow_feature_scale = flow_feature_scale
         self.embedding = TorchResNet18Embedding(width, d_em, embed_kernel)
         self.flownet = TorchFlowNet(width)
         self.attention = TorchSpatialMultiAttention(d_em, d_em, num_attention_maps, compute_dtype)
-        ch = lambda n: max(1, int(round(n * width)))  # noqa: E731
         self.pose_block = TorchResidualPoseBlock(
-            (d_em + 2) * num_attention_maps, crop_hw, (ch(128), ch(32), 8), ch(256), ch(128)
+            (d_em + 2) * num_attention_maps, crop_hw, *pose_block_sizes(width)
         )
 
     def forward(self, render: torch.Tensor, image: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -370,7 +370,7 @@ class TorchMARN(nn.Module):
         return {
             "dq": identity + raw_q,
             "dc_px": self.dc_scale_px * raw_t[:, :2],
-            "dt_z_m": self.dt_z_scale_m * raw_t[:, 2],
+            "dz": self.dz_scale * raw_t[:, 2],
             "attention": attention.permute(0, 2, 3, 1),
             "flow": flow.permute(0, 2, 3, 1),
         }
@@ -559,7 +559,7 @@ class TorchPoseModel(nn.Module):
         t_z = t[..., 2]
         dq = out["dq"].float().reshape(b, d, 4)
         dc = torch.clamp(out["dc_px"].float().reshape(b, d, 2), -self.max_dc_px, self.max_dc_px)
-        dt = torch.clamp(out["dt_z_m"].float().reshape(b, d), -self.max_dt_z_m, self.max_dt_z_m)
+        dt = torch.clamp(out["dz"].float().reshape(b, d), -self.max_dt_z_m, self.max_dt_z_m)
         dt = torch.maximum(dt, self.min_t_z_m - t_z)
         R_new = quat_to_rotmat(dq) @ R
         t_new = translation_from_center(c + dc, t_z + dt, K[:, None])

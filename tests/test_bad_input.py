@@ -865,7 +865,7 @@ def test_bounded_update_clamps_huge_and_non_finite_marn_outputs(model):
         "dq": jnp.array([[[1e30, 1e30, 0, 0], [inf, 0, 0, 0], [0, 0, 0, 0], [nan, 1, 0, 0],
                           [1, 0, 0, 0], [1, 0, 0, 0]]]),
         "dc_px": jnp.array([[[1e9, -1e9], [inf, -inf], [nan, nan], [3, 4], [0, 0], [0, 0]]]),
-        "dt_z_m": jnp.array([[-1e9, 1e9, nan, inf, -inf, -1e9]]),
+        "dz": jnp.array([[-1e9, 1e9, nan, inf, -inf, -1e9]]),
     }  # fmt: skip
     R_new, t_new = jax.jit(lambda *a: bounded_update(*a, model.cfg))(R, t, out, K)
     assert _all_finite((R_new, t_new))

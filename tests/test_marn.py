@@ -68,8 +68,8 @@ def test_variant_shapes(variant, top, pose_in, n_maps):
     assert variables["params"]["pose_block"]["fc"]["kernel"].shape[0] == 16 * 8 * 8
     out = jax.eval_shape(model.apply, variables, x, x)
     assert out["dq"].shape == (B, 4) and out["dc_px"].shape == (B, 2)
-    assert out["dt_z_m"].shape == (B,)
-    for k in ("dq", "dc_px", "dt_z_m"):
+    assert out["dz"].shape == (B,)
+    for k in ("dq", "dc_px", "dz"):
         assert out[k].dtype == jnp.float32
     if variant == 1:
         assert out["flow"] is None
@@ -115,7 +115,7 @@ def test_identity_update_at_init_and_attention_sums_to_one(model_and_vars):
     out = apply(variables, render, image)
     np.testing.assert_array_equal(np.asarray(out["dq"]), np.tile([1.0, 0, 0, 0], (B, 1)))
     np.testing.assert_array_equal(np.asarray(out["dc_px"]), 0.0)
-    np.testing.assert_array_equal(np.asarray(out["dt_z_m"]), 0.0)
+    np.testing.assert_array_equal(np.asarray(out["dz"]), 0.0)
     attn = np.asarray(out["attention"], np.float64)
     assert attn.shape == (B, H, W, 8) and np.all(attn > 0)
     np.testing.assert_allclose(attn.sum(axis=(1, 2)), 1.0, atol=1e-5)
@@ -146,7 +146,7 @@ def test_gradients_reach_every_submodule(model_and_vars):
         out, _ = model.apply(
             {**variables, "params": params}, render, image, train=True, mutable=["batch_stats"]
         )
-        pose = jnp.sum(out["dq"] * w_q) + jnp.sum(out["dc_px"] * w_c) + jnp.sum(out["dt_z_m"])
+        pose = jnp.sum(out["dq"] * w_q) + jnp.sum(out["dc_px"] * w_c) + jnp.sum(out["dz"])
         return pose + orth_loss(out["attention"])  # the maps are returned for L_orth
 
     grads = jax.jit(jax.grad(loss))(variables["params"])
@@ -165,7 +165,7 @@ def test_bfloat16_compute_close_to_float32(model_and_vars):
     out32 = apply(variables, render, image)
     model16 = model.clone(dtype=jnp.bfloat16)
     out16 = jax.jit(model16.apply)(variables, render, image)
-    for k in ("dq", "dc_px", "dt_z_m", "attention", "flow"):
+    for k in ("dq", "dc_px", "dz", "attention", "flow"):
         a, b = np.asarray(out32[k]), np.asarray(out16[k], np.float32)
         assert out16[k].dtype == jnp.float32, k
         scale = np.abs(a).max()

@@ -117,7 +117,7 @@ def test_marn_outputs_match_flax():
     want = apply(_flax_variables(torch_marn), jnp.asarray(render), jnp.asarray(image))
     with torch.no_grad():
         got = torch_marn(_nchw(render), _nchw(image))
-    for key in ("flow", "attention", "dq", "dc_px", "dt_z_m"):
+    for key in ("flow", "attention", "dq", "dc_px", "dz"):
         assert got[key].shape == want[key].shape, key
         scale = float(np.max(np.abs(np.asarray(want[key]))))
         np.testing.assert_allclose(

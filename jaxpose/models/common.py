@@ -55,9 +55,11 @@ def conv(
 def batch_norm(train: bool, *, epsilon: float, momentum: float, dtype: Dtype, name: str):
     """Flax batch norm over the channel axis; running stats live in the `batch_stats` collection.
 
-    `momentum` is Flax's (keep-fraction): torch's momentum 0.1 is Flax's 0.9.
+    `momentum` is Flax's (keep-fraction): torch's momentum 0.1 is Flax's 0.9. Returns
+    `f(x, mask=None)`; mask (B,) bool keeps samples out of the batch statistics (training mode;
+    padded instances), all of them counting if none is set.
     """
-    return nn.BatchNorm(
+    module = nn.BatchNorm(
         use_running_average=not train,
         momentum=momentum,
         epsilon=epsilon,
@@ -65,6 +67,15 @@ def batch_norm(train: bool, *, epsilon: float, momentum: float, dtype: Dtype, na
         param_dtype=jnp.float32,
         name=name,
     )
+
+    def apply(x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+        if mask is None or not train:
+            return module(x)
+        m = jnp.asarray(mask, bool)
+        m = m | ~jnp.any(m)
+        return module(x, mask=jnp.broadcast_to(m.reshape((-1,) + (1,) * (x.ndim - 1)), x.shape))
+
+    return apply
 
 
 def max_pool_torch(x: jax.Array, window: int, stride: int, pad: int) -> jax.Array:

@@ -24,8 +24,14 @@ Choices the paper leaves open (all fields):
 - ``flow_feature_scale``: the flow enters F_im_plus (and F_w is sampled with the flow in pixels)
   as flow * 1/20 (FlowNetS's div_flow), so it has the scale of the embedding.
 - Identity-update init: the output layers are zero-initialised; dq = (1, 0, 0, 0) + raw_q,
-  dc_px = ``dc_scale_px`` * raw_c, dt_z_m = ``dt_z_scale_m`` * raw_t, so the first prediction is
-  exactly the identity update. dq is not normalised (``geometry.quat_to_rotmat`` normalises).
+  dc_px = ``dc_scale_px`` * raw_c (crop pixels), dz = ``dz_scale`` * raw_t (the depth output,
+  in the unit the pipeline reads it in: metres for fixed crops, log depth ratio for zoom-in
+  crops), so the first prediction is exactly the identity update. dq is not normalised
+  (``geometry.quat_to_rotmat`` normalises).
+- Pose block sizes (``pose_block_sizes``) scale with ``width``: at 1/16 width 272 -> 8 -> 2 -> 8
+  channels and a 16-unit FC. Floors for tiny widths were tried and not kept: they changed the
+  finite-difference agreement of the gradient into PPN (tests/test_train.py) in a way not yet
+  understood, and no learning run showed them to help (bench/NOTES.md).
 - The flatten + FC ties the parameter shapes to the crop size: init and apply with the same H x W.
 
 Ablation variants (``variant``, paper's table):
@@ -46,14 +52,16 @@ import jax
 import jax.numpy as jnp
 
 from jaxpose.flow import warp
+from jaxpose.models.common import scaled
 from jaxpose.models.flownet import FlowNetS
 from jaxpose.models.resnet import ResNet18Embedding
 
 Dtype = Any
 
 
-def _channels(base: int, width: float) -> int:
-    return max(1, int(round(base * width)))
+def pose_block_sizes(width: float) -> tuple[tuple[int, int, int], int, int]:
+    """(conv channels, FC features, head features) of the residual pose block at `width`."""
+    return (scaled(128, width), scaled(32, width), 8), scaled(256, width), scaled(128, width)
 
 
 class SpatialMultiAttention(nn.Module):
@@ -119,10 +127,12 @@ class ResidualPoseBlock(nn.Module):
 class MARN(nn.Module):
     """Multi-attentional refinement network; see the module docstring.
 
-    ``__call__(render, image, train=False)``: render, image (B, H, W, 3) float32 in [0, 1]
-    (H, W divisible by 64) -> dict(
+    ``__call__(render, image, train=False, mask=None)``: render, image (B, H, W, 3) float32 in
+    [0, 1] (H, W divisible by 64); mask (B,) bool: the crops that count in the batch statistics
+    (training mode; padded instances are left out) -> dict(
       dq (B, 4) float32 relative rotation quaternion (w, x, y, z), not normalised,
-      dc_px (B, 2) float32 centre shift in pixels, dt_z_m (B,) float32 depth shift in metres,
+      dc_px (B, 2) float32 centre shift in crop pixels, dz (B,) float32 depth output (metres
+      or log depth ratio, as the pipeline reads it),
       attention (B, H, W, N) float32 softmax maps (variants 3, 4) or None,
       flow (B, H, W, 2) float32 flow_r->im in pixels (variants 2-4) or None).
     The embedding's (and a batch-norm FlowNetS's) statistics live in ``batch_stats``.
@@ -134,7 +144,7 @@ class MARN(nn.Module):
     width: float = 1.0
     dtype: Dtype = jnp.float32
     dc_scale_px: float = 10.0
-    dt_z_scale_m: float = 0.05
+    dz_scale: float = 0.05
     attention_scale_hw: bool = True
     flow_feature_scale: float = 1.0 / 20.0
     flownet_batch_norm: bool = False  # FlowNetS-BN layout (checkpoints exist with and without)
@@ -152,13 +162,20 @@ class MARN(nn.Module):
             raise ValueError(f"crop H, W must be divisible by 64, got {render.shape[1:3]}")
 
     @nn.compact
-    def __call__(self, render: jnp.ndarray, image: jnp.ndarray, train: bool = False):
+    def __call__(
+        self,
+        render: jnp.ndarray,
+        image: jnp.ndarray,
+        train: bool = False,
+        mask: jnp.ndarray | None = None,
+    ):
         self._check_inputs(render, image)
         b = render.shape[0]
         embedding = ResNet18Embedding(
             width=self.width, d_em=self.d_em, dtype=self.dtype, name="embedding"
         )
-        feats = embedding(jnp.concatenate([render, image], axis=0), train=train)
+        both = None if mask is None else jnp.concatenate([mask, mask], axis=0)
+        feats = embedding(jnp.concatenate([render, image], axis=0), train=train, mask=both)
         F_r, F_im = feats[:b], feats[b:]
 
         flow = None
@@ -188,10 +205,11 @@ class MARN(nn.Module):
                     name="attention",
                 )(F_w, F_im_plus)
 
+        conv_channels, fc_features, head_features = pose_block_sizes(self.width)
         raw_q, raw_t = ResidualPoseBlock(
-            conv_channels=(_channels(128, self.width), _channels(32, self.width), 8),
-            fc_features=_channels(256, self.width),
-            head_features=_channels(128, self.width),
+            conv_channels=conv_channels,
+            fc_features=fc_features,
+            head_features=head_features,
             dtype=self.dtype,
             name="pose_block",
         )(x.astype(self.dtype))
@@ -199,7 +217,7 @@ class MARN(nn.Module):
         return dict(
             dq=identity + raw_q,
             dc_px=self.dc_scale_px * raw_t[:, :2],
-            dt_z_m=self.dt_z_scale_m * raw_t[:, 2],
+            dz=self.dz_scale * raw_t[:, 2],
             attention=attention,
             flow=flow,
         )

@@ -60,14 +60,14 @@ class BasicBlock(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool, mask: jax.Array | None = None) -> jax.Array:
         bn = lambda name: batch_norm(
             train, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype, name=name
         )
         y = conv(self.features, 3, self.stride, use_bias=False, dtype=self.dtype, name="conv1")(x)
-        y = nn.relu(bn("bn1")(y))
+        y = nn.relu(bn("bn1")(y, mask))
         y = conv(self.features, 3, 1, use_bias=False, dtype=self.dtype, name="conv2")(y)
-        y = bn("bn2")(y)
+        y = bn("bn2")(y, mask)
         if self.stride != 1 or x.shape[-1] != self.features:
             x = conv(
                 self.features,
@@ -77,7 +77,7 @@ class BasicBlock(nn.Module):
                 dtype=self.dtype,
                 name="downsample_conv",
             )(x)
-            x = bn("downsample_bn")(x)
+            x = bn("downsample_bn")(x, mask)
         return nn.relu(y + x)
 
 
@@ -92,11 +92,15 @@ class ResNet18Encoder(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
+    def __call__(
+        self, x: jax.Array, train: bool = False, mask: jax.Array | None = None
+    ) -> dict[str, jax.Array]:
         x = imagenet_normalize(x.astype(jnp.float32)).astype(self.dtype)
         c0 = scaled(64, self.width)
         x = conv(c0, 7, 2, use_bias=False, dtype=self.dtype, name="conv1")(x)
-        x = batch_norm(train, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype, name="bn1")(x)
+        x = batch_norm(train, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype, name="bn1")(
+            x, mask
+        )
         x = nn.relu(x)
         feats = {"stem": x}
         x = max_pool_torch(x, 3, 2, 1)
@@ -107,7 +111,7 @@ class ResNet18Encoder(nn.Module):
                     stride if i == 0 else 1,
                     self.dtype,
                     name=f"{name}_{i}",
-                )(x, train)
+                )(x, train, mask)
             feats[name] = x
         return feats
 
@@ -124,10 +128,12 @@ class ResNet18Embedding(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, train: bool = False, mask: jax.Array | None = None
+    ) -> jax.Array:
         check_images(x, "ResNet18Embedding input x")
         h, w = x.shape[1], x.shape[2]
-        feats = ResNet18Encoder(self.width, self.dtype, name="encoder")(x, train)
+        feats = ResNet18Encoder(self.width, self.dtype, name="encoder")(x, train, mask)
         skips = (
             (feats["layer3"], 256),
             (feats["layer2"], 128),
@@ -141,7 +147,7 @@ class ResNet18Embedding(nn.Module):
             y = conv(scaled(ch, self.width), 3, use_bias=False, dtype=self.dtype, name=f"dec{i}")(y)
             y = batch_norm(
                 train, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype, name=f"dec{i}_bn"
-            )(y)
+            )(y, mask)
             y = nn.relu(y)
         y = conv(
             self.d_em,
