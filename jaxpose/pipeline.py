@@ -1,12 +1,16 @@
 """The whole estimator: PPN -> decode -> `lax.scan` of MARN refinements; `make_estimator`.
 
-One refinement iteration (paper, Sec. MARN), for every detection at its current pose (R, t):
-render the object into a crop x crop window centred on its projected centre (intrinsics
-`K_crop`), cut the real image at the same, sub-pixel place after masking it with the projected
-3D box padded by epsilon, run MARN on (render, real), and update the pose:
-c <- c + dc, t_z <- t_z + dt_z, R <- dR R, t_x, t_y by eq. 1. The number of iterations is
-static; gradients flow through every iteration, the render, the crop position and the initial
-pose back into PPN unless `pipeline.stop_gradient_render` / `stop_gradient_iterations` cut them.
+One refinement iteration (`refine_step`; paper, Sec. MARN), for every detection at its current
+pose (R, t): render the object into a crop x crop window centred on its projected centre
+(intrinsics `K_crop`), cut the real image at the same, sub-pixel place after masking it with
+the projected 3D box padded by epsilon, run MARN on (render, real), and update the pose:
+c <- c + dc, t_z <- t_z + dt_z, R <- dR R, t_x, t_y by eq. 1. With `pipeline.crop_mode="zoom"`
+the window follows the projected box and is resized to the crop (`crops` module docstring);
+MARN's centre shift is then in crop pixels (divided by the crop's scale for the image) and
+its depth output a log depth ratio, the units the network sees. `refine` scans `refine_step`;
+the number of iterations is static; gradients flow through every iteration, the render, the
+crop position and the initial pose back into PPN unless `pipeline.stop_gradient_render` /
+`stop_gradient_iterations` cut them.
 
 Variables are one pytree `{"ppn": {"params", "batch_stats"}, "marn": {...}}`. Every function
 here is pure and jit-safe; under jit nothing raises: invalid poses (non-finite, behind the
@@ -118,7 +122,7 @@ class PoseModel:
             variant=m.variant,
             dtype=self.compute_dtype,
             dc_scale_px=p.dc_scale_px,
-            dt_z_scale_m=p.dt_z_scale_m,
+            dz_scale=p.dz_log_scale if p.crop_mode == "zoom" else p.dt_z_scale_m,
         )
 
     def init(self, key: jax.Array) -> dict[str, Any]:
@@ -132,12 +136,12 @@ class PoseModel:
         return {"ppn": dict(init_ppn(k_ppn, image)), "marn": dict(init_marn(k_marn, crop, crop))}
 
 
-def _apply(module, variables, *args, train: bool):
+def _apply(module, variables, *args, train: bool, **kwargs):
     """Apply a module; in training mode also return the updated batch statistics."""
     if train and "batch_stats" in variables:
-        out, updates = module.apply(variables, *args, train=True, mutable=["batch_stats"])
+        out, updates = module.apply(variables, *args, train=True, mutable=["batch_stats"], **kwargs)
         return out, {**variables, "batch_stats": updates["batch_stats"]}
-    return module.apply(variables, *args, train=train), variables
+    return module.apply(variables, *args, train=train, **kwargs), variables
 
 
 def prepare_ppn_input(images: jax.Array, K: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -168,25 +172,64 @@ def sanitize_pose(
     return R, t, ok
 
 
+# bound of a zoom-mode depth output (a log ratio): one step changes the depth by at most e
+MAX_DZ_LOG = 1.0
+
+
 def bounded_update(
-    R: jax.Array, t: jax.Array, marn_out: dict[str, jax.Array], K: jax.Array, cfg: Config
+    R: jax.Array,
+    t: jax.Array,
+    marn_out: dict[str, jax.Array],
+    K: jax.Array,
+    cfg: Config,
+    scale: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """The MARN update rule with a documented clamp of one step.
 
-    |dc| <= pipeline.max_dc_px per axis, |dt_z| <= pipeline.max_dt_z_m and the new depth stays
-    >= pipeline.min_t_z_m, so a wild prediction cannot throw a pose behind the camera or to
-    infinity. Non-finite network outputs become the identity update.
+    marn_out: dq (..., 4), dc_px (..., 2) crop pixels, dz (...) (metres for fixed crops, log
+    depth ratio for zoom crops); scale (...) crop pixels per image pixel (None: 1).
+    |dc| <= pipeline.max_dc_px crop pixels per axis, |dt_z| <= pipeline.max_dt_z_m and the new
+    depth stays >= pipeline.min_t_z_m, so a wild prediction cannot throw a pose behind the
+    camera or to infinity. Non-finite network outputs become the identity update.
     """
     p = cfg.pipeline
     identity = jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32)
     dq = marn_out["dq"].astype(jnp.float32)
     dq = jnp.where(jnp.all(jnp.isfinite(dq), axis=-1, keepdims=True), dq, identity)
     dc = jnp.nan_to_num(marn_out["dc_px"].astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    dt = jnp.nan_to_num(marn_out["dt_z_m"].astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    dz = jnp.nan_to_num(marn_out["dz"].astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
     dc = jnp.clip(dc, -p.max_dc_px, p.max_dc_px)
+    if scale is not None:
+        dc = dc / scale[..., None]
+    if p.crop_mode == "zoom":
+        dt = t[..., 2] * jnp.expm1(jnp.clip(dz, -MAX_DZ_LOG, MAX_DZ_LOG))
+    else:
+        dt = dz
     dt = jnp.clip(dt, -p.max_dt_z_m, p.max_dt_z_m)
     dt = jnp.maximum(dt, p.min_t_z_m - t[..., 2])
     return geometry.marn_update(R, t, dq, dc, dt, K)
+
+
+@struct.dataclass
+class StepRecord:
+    """What one refinement iteration saw and did, N = B * D instances, S = crop size.
+
+    R (N, 3, 3), t (N, 3): the pose it started from; K_crop (N, 3, 3); scale (N,) crop pixels
+    per image pixel; rendered (N, S, S, 3) and real (N, S, S, 3) crops; depth (N, S, S) metres of
+    the render (0 off the object); marn: MARN's outputs (dq (N, 4), dc_px (N, 2), dz (N,),
+    flow (N, S, S, 2) or zeros (N, 1, 1, 2), attention (N, S, S, n) or zeros (N, 1, 1, 1));
+    valid (N,) bool (new pose finite and in front, crop in view).
+    """
+
+    R: jax.Array
+    t: jax.Array
+    K_crop: jax.Array
+    scale: jax.Array
+    rendered: jax.Array
+    real: jax.Array
+    depth: jax.Array
+    marn: dict[str, jax.Array]
+    valid: jax.Array
 
 
 @struct.dataclass
@@ -196,7 +239,7 @@ class Refinement:
     R_iters (N, T + 1, 3, 3), t_iters (N, T + 1, 3): index 0 is the input pose.
     attention (T, N, h, w, n) attention maps per iteration (zeros (T, N, 1, 1, 1) for variants
     without attention); valid (N,) bool; marn_variables: MARN variables with updated batch
-    statistics (training mode).
+    statistics (training mode); records: the StepRecord of every iteration, stacked (T, ...).
     """
 
     R_iters: jax.Array
@@ -204,6 +247,7 @@ class Refinement:
     attention: jax.Array
     valid: jax.Array
     marn_variables: Any
+    records: StepRecord
 
 
 def real_crops(
@@ -225,14 +269,87 @@ def real_crops(
     size = p.crop_size
     b, d = R.shape[:2]
 
+    zoom = p.zoom if p.crop_mode == "zoom" else 0.0
+
     def per_slot(R_s, t_s, bmin_s, bmax_s):
         return crops.real_crop(
-            images, K, R_s, t_s, bmin_s, bmax_s, (size, size), p.epsilon_px, p.mask_softness_px
+            images,
+            K,
+            R_s,
+            t_s,
+            bmin_s,
+            bmax_s,
+            (size, size),
+            p.epsilon_px,
+            p.mask_softness_px,
+            zoom,
         )
 
     crop, K_crop, ok = jax.vmap(per_slot, in_axes=1, out_axes=1)(R, t, bbox_min, bbox_max)
     n = b * d
     return crop.reshape(n, size, size, 3), K_crop.reshape(n, 3, 3), ok.reshape(n)
+
+
+def refine_step(
+    model: PoseModel,
+    marn_variables: Any,
+    objects: ObjectSet,
+    images: jax.Array,
+    K: jax.Array,
+    R: jax.Array,
+    t: jax.Array,
+    obj_idx: jax.Array,
+    train: bool = False,
+    instance_mask: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array, Any, StepRecord]:
+    """One refinement iteration: crop, render, MARN, bounded update.
+
+    images (B, H, W, 3) float32 [0, 1], K (B, 3, 3); R (B, D, 3, 3), t (B, D, 3) metres;
+    obj_idx (B, D) int32; instance_mask (N,) bool, the instances that count in MARN's batch
+    statistics in training mode (None: all). Returns (R_new (B, D, 3, 3), t_new (B, D, 3), MARN
+    variables (with updated batch statistics in training mode), StepRecord over N = B * D
+    instances).
+    """
+    p = model.cfg.pipeline
+    b, d = obj_idx.shape
+    n, size = b * d, p.crop_size
+    meshes = objects.meshes
+    real, K_crop, in_view = real_crops(
+        images, K, R, t, meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx], model.cfg
+    )
+    K_inst = jnp.broadcast_to(K[:, None], (b, d, 3, 3)).reshape(n, 3, 3)
+    scale = K_crop[:, 0, 0] / K_inst[:, 0, 0]
+    image = render(
+        meshes,
+        obj_idx.reshape(n),
+        R.reshape(n, 3, 3),
+        t.reshape(n, 3),
+        K_crop,
+        height=size,
+        width=size,
+        stop_gradient=p.stop_gradient_render,
+    )
+    out, marn_variables = _apply(
+        model.marn, marn_variables, image.rgb, real, train=train, mask=instance_mask
+    )
+    R_new, t_new = bounded_update(
+        R.reshape(n, 3, 3), t.reshape(n, 3), out, K_inst, model.cfg, scale
+    )
+    R_new, t_new, ok = sanitize_pose(R_new, t_new, p.min_t_z_m)
+    zeros = {"attention": jnp.zeros((n, 1, 1, 1)), "flow": jnp.zeros((n, 1, 1, 2))}
+    marn_out = {k: (zeros[k] if v is None else v.astype(jnp.float32)) for k, v in out.items()}
+    record = StepRecord(
+        R=R.reshape(n, 3, 3),
+        t=t.reshape(n, 3),
+        K_crop=K_crop,
+        scale=scale,
+        rendered=image.rgb,
+        real=real,
+        depth=image.depth,
+        marn=marn_out,
+        valid=ok & in_view,
+    )
+    return R_new.reshape(b, d, 3, 3), t_new.reshape(b, d, 3), marn_variables, record
 
 
 def refine(
@@ -246,68 +363,42 @@ def refine(
     obj_idx: jax.Array,
     iterations: int,
     train: bool = False,
+    instance_mask: jax.Array | None = None,
 ) -> Refinement:
-    """Refine D poses per image with MARN, `iterations` times, in one `lax.scan`.
+    """Refine D poses per image with MARN, `iterations` times: a `lax.scan` of `refine_step`.
 
     images (B, H, W, 3) float32 [0, 1] in the camera K (B, 3, 3); R0 (B, D, 3, 3), t0 (B, D, 3)
-    metres; obj_idx (B, D) int32. Returns a Refinement whose per-instance arrays are
-    flattened to N = B * D (row-major over (B, D)).
+    metres; obj_idx (B, D) int32; instance_mask (N,) bool as in `refine_step`. Returns a
+    Refinement whose per-instance arrays are flattened to N = B * D (row-major over (B, D)).
     """
-    cfg = model.cfg
-    p = cfg.pipeline
+    p = model.cfg.pipeline
     b, d = obj_idx.shape
     n = b * d
-    size = p.crop_size
-    meshes = objects.meshes
     R0, t0, valid = sanitize_pose(R0, t0, p.min_t_z_m)
-    flat_idx = obj_idx.reshape(n)
-    bbox_min = meshes.bbox_min[obj_idx]
-    bbox_max = meshes.bbox_max[obj_idx]
-    K_inst = jnp.broadcast_to(K[:, None], (b, d, 3, 3))
 
     def step(carry, _):
         R, t, variables = carry  # R (B, D, 3, 3), t (B, D, 3)
         if p.stop_gradient_iterations:
             R, t = jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)
-        real, K_crop, in_view = real_crops(images, K, R, t, bbox_min, bbox_max, cfg)
-        rendered = render(
-            meshes,
-            flat_idx,
-            R.reshape(n, 3, 3),
-            t.reshape(n, 3),
-            K_crop,
-            height=size,
-            width=size,
-            stop_gradient=p.stop_gradient_render,
-        ).rgb
-        out, variables = _apply(model.marn, variables, rendered, real, train=train)
-        R_new, t_new = bounded_update(
-            R, t, jax.tree.map(lambda x: x.reshape(b, d, *x.shape[1:]), out), K_inst, cfg
+        R_new, t_new, variables, record = refine_step(
+            model, variables, objects, images, K, R, t, obj_idx, train, instance_mask
         )
-        R_new, t_new, ok = sanitize_pose(R_new, t_new, p.min_t_z_m)
-        attn = out.get("attention")
-        if attn is None:
-            attn = jnp.zeros((n, 1, 1, 1), jnp.float32)
-        return (R_new, t_new, variables), (
-            R_new,
-            t_new,
-            attn.astype(jnp.float32),
-            ok.reshape(n) & in_view,
-        )
+        return (R_new, t_new, variables), (R_new, t_new, record)
 
-    (_, _, marn_variables), (R_seq, t_seq, attn_seq, ok_seq) = jax.lax.scan(
+    (_, _, marn_variables), (R_seq, t_seq, records) = jax.lax.scan(
         step, (R0, t0, marn_variables), None, length=iterations
     )
     # (T, B, D, ...) -> (N, T + 1, ...)
     R_iters = jnp.concatenate([R0[None], R_seq], axis=0).reshape(iterations + 1, n, 3, 3)
     t_iters = jnp.concatenate([t0[None], t_seq], axis=0).reshape(iterations + 1, n, 3)
-    ok_all = valid.reshape(n) & jnp.all(ok_seq.reshape(iterations, n), axis=0)
+    ok_all = valid.reshape(n) & jnp.all(records.valid, axis=0)
     return Refinement(
         R_iters=jnp.moveaxis(R_iters, 0, 1),
         t_iters=jnp.moveaxis(t_iters, 0, 1),
-        attention=attn_seq,
+        attention=records.marn["attention"],
         valid=ok_all,
         marn_variables=marn_variables,
+        records=records,
     )
 
 
