@@ -65,6 +65,10 @@ class PipelineConfig:
 
     iterations: int = 2  # 2 on LINEMOD, 4 on Occlusion / YCB-V
     crop_size: int = 256  # H = W of the MARN crops
+    # fixed: the paper's crop_size window at native resolution; zoom: a window of `zoom` x the
+    # projected box's larger side resized to crop_size (DeepIM), K_crop carrying the scale
+    crop_mode: str = "fixed"
+    zoom: float = 1.5
     epsilon_px: float = 10.0  # projected-box padding of the real-image mask
     mask_softness_px: float = 1.0  # logistic edge of that mask (0 = hard), gives pose gradients
     conf_threshold: float = 0.3
@@ -72,9 +76,10 @@ class PipelineConfig:
     max_detections: int = 4
     stop_gradient_render: bool = False  # DeepIM-style: no gradient through the render
     stop_gradient_iterations: bool = False  # cut the gradient between refinement iterations
-    dc_scale_px: float = 10.0  # MARN centre head output unit, pixels
-    dt_z_scale_m: float = 0.05  # MARN depth head output unit, metres
-    max_dc_px: float = 64.0  # documented clamp of one update (Errors and bad input)
+    dc_scale_px: float = 10.0  # MARN centre head output unit, crop pixels
+    dt_z_scale_m: float = 0.05  # MARN depth head output unit, metres (fixed crops)
+    dz_log_scale: float = 0.1  # MARN depth head output unit, log depth ratio (zoom crops)
+    max_dc_px: float = 64.0  # clamp of one update's centre shift, crop pixels
     max_dt_z_m: float = 0.25
     min_t_z_m: float = 0.05  # poses are kept in front of the camera
 
@@ -92,6 +97,12 @@ class LossConfig:
     lambda_switch_epoch: int = 10  # from this epoch on both lambdas are 1
     num_points: int = 10_000  # model points M for L_pose / L_ref
     sym_chunk: int = 1024
+    # Beyond the paper, for nets that start from random weights (0 = the paper's L_total):
+    # L_update, supervision of MARN's raw outputs by the ideal update to the ground truth, and
+    # L_flow, end-point error of FlowNetS against the true render -> real flow
+    update_weight: float = 0.0
+    flow_weight: float = 0.0
+    orth_warmup_steps: int = 0  # kappa ramps linearly from 0 over these steps
 
 
 @dataclass(frozen=True)
@@ -107,7 +118,9 @@ class TrainConfig:
     warmup_steps: int = 200
     schedule: str = "cosine"  # cosine | constant
     grad_clip_norm: float = 10.0
-    freeze_flow_epochs: int = 2  # FlowNetS frozen for the first epochs (paper)
+    # FlowNetS frozen for the first epochs (paper), only when its weights are imported
+    # (train.init_from): freezing a randomly initialised FlowNetS would freeze noise
+    freeze_flow_epochs: int = 2
     marn_gt_fraction: float = 0.5  # share of MARN inputs from perturbed GT; rest from PPN poses
     # PPN poses outside the perturbation range below (rotation or translation error) are
     # replaced by perturbed GT: early in training they are hundreds of mm off, beyond what one
@@ -141,6 +154,7 @@ _CHOICES = {
     "model.dtype": ("float32", "bfloat16"),
     "model.variant": (1, 2, 3, 4),
     "model.reorg": ("space_to_depth", "darknet"),
+    "pipeline.crop_mode": ("fixed", "zoom"),
     "data.dataset": ("synthetic", "lm", "lmo", "ycbv"),
     "train.schedule": ("cosine", "constant"),
     "train.nan_policy": ("skip", "stop"),

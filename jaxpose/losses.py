@@ -286,7 +286,14 @@ def orth_loss(attn: ArrayLike, mask: ArrayLike | None = None) -> Array:
     return _masked_mean(per, mask)
 
 
-_TERM_WEIGHT = {"pose": "alpha", "conf": "beta", "ref": "gamma", "orth": "kappa"}
+_TERM_WEIGHT = {
+    "pose": "alpha",
+    "conf": "beta",
+    "ref": "gamma",
+    "orth": "kappa",
+    "update": "update_weight",  # jaxpose.supervision, beyond the paper
+    "flow": "flow_weight",
+}
 
 
 def total_loss(
@@ -295,10 +302,14 @@ def total_loss(
     beta: float = 0.05,
     gamma: float = 0.1,
     kappa: float = 0.01,
+    update_weight: float = 0.0,
+    flow_weight: float = 0.0,
 ) -> tuple[Array, dict[str, Array]]:
-    """L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth.
+    """L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth
+    (+ update_weight L_update + flow_weight L_flow, `jaxpose.supervision`; 0 in the paper).
 
-    terms: any subset of {"pose", "conf", "ref", "orth"} (scalars); missing terms count 0
+    terms: any subset of {"pose", "conf", "ref", "orth", "update", "flow"} (scalars); missing
+    terms count 0
     (e.g. PPN-only training). Returns (total, dict of the unweighted terms plus "total").
     `total_loss(terms, **dataclasses.asdict(LossWeights()))` uses a LossWeights.
     """
@@ -307,7 +318,14 @@ def total_loss(
         raise ValueError(
             f"terms: unknown loss terms {sorted(unknown)}; expected {list(_TERM_WEIGHT)}"
         )
-    weights = {"alpha": alpha, "beta": beta, "gamma": gamma, "kappa": kappa}
+    weights = {
+        "alpha": alpha,
+        "beta": beta,
+        "gamma": gamma,
+        "kappa": kappa,
+        "update_weight": update_weight,
+        "flow_weight": flow_weight,
+    }
     out = {k: jnp.asarray(v) for k, v in terms.items()}
     total = sum((weights[_TERM_WEIGHT[k]] * v for k, v in out.items()), jnp.zeros((), jnp.float32))
     out["total"] = total

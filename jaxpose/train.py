@@ -13,7 +13,9 @@ PPN's own poses (gradient flows through the render and the crops into PPN; with
 `train.marn_ppn_in_range_only` only those within that perturbation range), refines them
 `train.train_iterations` times (L_ref on every iteration's pose, averaged), with L_orth on the
 attention maps. L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth, Adam with
-warm-up and cosine decay, gradient clipping, FlowNetS frozen for `train.freeze_flow_epochs`.
+warm-up and cosine decay, gradient clipping, FlowNetS frozen for `train.freeze_flow_epochs`
+when its weights were imported. Beyond the paper (0 in its L_total): L_update and L_flow,
+direct supervision of MARN by the ideal update and the true flow (`jaxpose.supervision`).
 The log also reports L_ref_input, the same loss on MARN's input poses (not trained on): while
 L_ref stays above it, the refinement makes poses worse.
 
@@ -42,10 +44,11 @@ import orbax.checkpoint as ocp
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxpose import decode, geometry, losses
+from jaxpose import decode, geometry, losses, supervision
 from jaxpose.config import Config, ConfigError, load_config, to_dict
 from jaxpose.data.targets import perturb_pose
 from jaxpose.pipeline import (
+    MAX_DZ_LOG,
     PPN_INPUT,
     ObjectSet,
     PoseModel,
@@ -53,6 +56,7 @@ from jaxpose.pipeline import (
     refine,
     sanitize_pose,
 )
+from renderers import render
 
 
 @struct.dataclass
@@ -199,12 +203,14 @@ def compute_losses(
     key: jax.Array,
     lambdas: jax.Array,
     train: bool = True,
+    orth_scale: jax.Array | float = 1.0,
 ) -> tuple[jax.Array, tuple[dict[str, jax.Array], Any]]:
     """L_total of one batch and its terms; also the variables with updated batch statistics.
 
     batch: image (B, H, W, 3) [0, 1], K (B, 3, 3), obj_idx (B, O), R (B, O, 3, 3), t (B, O, 3),
     obj_valid (B, O), conf (B, S, S, C), cell_mask (B, S, S, C). lambdas: (lambda_obj,
-    lambda_noobj) as a traced (2,) array so the schedule does not recompile.
+    lambda_noobj) as a traced (2,) array so the schedule does not recompile; orth_scale
+    multiplies kappa (the `loss.orth_warmup_steps` ramp).
     """
     cfg = model.cfg
     lc = cfg.loss
@@ -236,10 +242,13 @@ def compute_losses(
     terms = {"pose": L_pose, "conf": L_conf}
     marn_vars = variables["marn"]
     if iters > 0:
-        ref = refine(model, marn_vars, objects, images, K, R0, t0, obj_idx, iters, train=train)
-        marn_vars = ref.marn_variables
         n = obj_idx.size
         mask = (valid & ok0).reshape(n)
+        # padded object slots stay out of MARN's batch statistics
+        ref = refine(
+            model, marn_vars, objects, images, K, R0, t0, obj_idx, iters, train, instance_mask=mask
+        )
+        marn_vars = ref.marn_variables
         pts = points.reshape(n, *points.shape[2:])
         sym = symmetric.reshape(n)
         R_g, t_g = R_gt.reshape(n, 3, 3), t_gt.reshape(n, 3)
@@ -259,20 +268,102 @@ def compute_losses(
         ]
         # deep supervision of the unrolled scan: the refined poses' L_ref, averaged
         terms["ref"] = jnp.mean(jnp.stack(per_stage[1:]))
-        terms["orth"] = losses.orth_loss(ref.attention, mask=jnp.broadcast_to(mask, (iters, n)))
+        terms["orth"] = orth_scale * losses.orth_loss(
+            ref.attention, mask=jnp.broadcast_to(mask, (iters, n))
+        )
+        terms |= marn_supervision(model, objects, ref.records, R_g, t_g, K, obj_idx, sym, mask)
         diagnostics = {  # not part of L_total
             # the same loss on MARN's input poses: L_ref below it means the refinement helps
             "L_ref_input": jax.lax.stop_gradient(per_stage[0]),
             # share of the valid MARN inputs that are PPN's poses (the rest: perturbed GT)
             "marn_ppn_share": jnp.sum(~use_gt & valid) / jnp.maximum(jnp.sum(valid), 1),
+            # 1: uniform attention maps, H W: one-hot (what L_orth pulls towards)
+            "attention_peak": supervision.attention_peak(
+                jax.lax.stop_gradient(ref.attention), jnp.broadcast_to(mask, (iters, n))
+            ),
         }
     else:
         diagnostics = {}
     total, terms = losses.total_loss(
-        terms, alpha=lc.alpha, beta=lc.beta, gamma=lc.gamma, kappa=lc.kappa
+        terms,
+        alpha=lc.alpha,
+        beta=lc.beta,
+        gamma=lc.gamma,
+        kappa=lc.kappa,
+        update_weight=lc.update_weight,
+        flow_weight=lc.flow_weight,
     )
     terms = {f"L_{k}": v for k, v in terms.items()} | diagnostics
     return total, (terms, {"ppn": ppn_vars, "marn": marn_vars})
+
+
+def marn_supervision(
+    model: PoseModel,
+    objects: ObjectSet,
+    records: Any,
+    R_gt: jax.Array,
+    t_gt: jax.Array,
+    K: jax.Array,
+    obj_idx: jax.Array,
+    symmetric: jax.Array,
+    mask: jax.Array,
+) -> dict[str, jax.Array]:
+    """L_update of every iteration (always; weighted by `loss.update_weight`) and, when
+    `loss.flow_weight` > 0 and the variant has a flow net, L_flow (`jaxpose.supervision`).
+
+    records: the refinement's StepRecord stacked over T iterations of N instances; R_gt
+    (N, 3, 3), t_gt (N, 3); K (B, 3, 3); obj_idx (B, D); symmetric, mask (N,).
+    """
+    p, lc = model.cfg.pipeline, model.cfg.loss
+    T, n = records.scale.shape
+    b, d = obj_idx.shape
+    zoom = p.crop_mode == "zoom"
+    K_inst = jnp.broadcast_to(K[:, None], (b, d, 3, 3)).reshape(n, 3, 3)
+    every = lambda x: jnp.broadcast_to(x[None], (T, *x.shape))  # noqa: E731  (N, ...) -> (T, N, ...)
+    target = jax.lax.stop_gradient(
+        supervision.ideal_update(
+            records.R, records.t, every(R_gt), every(t_gt), every(K_inst), records.scale, zoom
+        )
+    )
+    masks = every(mask) & records.valid
+    out = {
+        "update": supervision.update_loss(
+            records.marn,
+            target,
+            every(symmetric),
+            masks,
+            dc_unit_px=p.dc_scale_px,
+            dz_unit=p.dz_log_scale if zoom else p.dt_z_scale_m,
+            max_dc_px=p.max_dc_px,
+            max_dz=MAX_DZ_LOG if zoom else p.max_dt_z_m,
+        )
+    }
+    if lc.flow_weight > 0 and model.cfg.model.variant >= 2:
+        s = p.crop_size
+        flat = lambda x: x.reshape(T * n, *x.shape[2:])  # noqa: E731
+        gt_render = render(
+            objects.meshes,
+            jnp.tile(obj_idx.reshape(n), T),
+            jnp.tile(R_gt, (T, 1, 1)),
+            jnp.tile(t_gt, (T, 1)),
+            flat(records.K_crop),
+            height=s,
+            width=s,
+            stop_gradient=True,
+        )
+        flow_gt, valid = supervision.true_flow(
+            flat(jax.lax.stop_gradient(records.depth)),
+            flat(jax.lax.stop_gradient(records.K_crop)),
+            flat(jax.lax.stop_gradient(records.R)),
+            flat(jax.lax.stop_gradient(records.t)),
+            jnp.tile(R_gt, (T, 1, 1)),
+            jnp.tile(t_gt, (T, 1)),
+            gt_render.depth,
+        )
+        out["flow"] = supervision.flow_loss(
+            flat(records.marn["flow"]), flow_gt, valid, masks.reshape(T * n)
+        )
+    return out
 
 
 def _apply_train(module, variables, x, train):
@@ -292,9 +383,18 @@ def make_train_step(model: PoseModel, optimizer: optax.GradientTransformation, s
     def train_step(state: TrainState, objects: ObjectSet, batch, lambdas, flow_trainable):
         key = jax.random.fold_in(jax.random.PRNGKey(seed), state.step)
 
+        warm = model.cfg.loss.orth_warmup_steps
+        orth_scale = jnp.minimum(1.0, state.step / warm) if warm > 0 else 1.0
+
         def loss_fn(params):
             return compute_losses(
-                model, with_params(state.variables, params), objects, batch, key, lambdas
+                model,
+                with_params(state.variables, params),
+                objects,
+                batch,
+                key,
+                lambdas,
+                orth_scale=orth_scale,
             )
 
         (total, (terms, new_vars)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
@@ -638,9 +738,12 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
     optimizer = make_optimizer(cfg, steps_per_epoch)
     state = create_train_state(model, optimizer, init_key(cfg.train.seed))
 
+    flow_pretrained = False
     if cfg.train.init_from:
         with _setup_errors():
-            state = state.replace(variables=graft_pretrained(state.variables, cfg.train.init_from))
+            variables, targets = graft_pretrained(state.variables, cfg.train.init_from)
+        state = state.replace(variables=variables)
+        flow_pretrained = any(t[:2] == ("marn", "flownet") for t in targets)
     ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
     start = 0
     if resume and ckpt.latest_step() is not None:
@@ -712,7 +815,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
             it = iter(loader)
             continue
         epoch = step // steps_per_epoch
-        flow_on = np.float32(epoch >= cfg.train.freeze_flow_epochs)
+        flow_on = np.float32(epoch >= cfg.train.freeze_flow_epochs or not flow_pretrained)
         state, metrics = step_fn(
             state,
             objects_d,
@@ -737,20 +840,23 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
     return {"step": step, "eval": last_eval}
 
 
-def graft_pretrained(variables: Any, paths: str) -> Any:
+def graft_pretrained(variables: Any, paths: str) -> tuple[Any, list[tuple[str, ...]]]:
     """Replace sub-networks by imported pretrained weights (`python -m jaxpose.convert` outputs).
 
     paths: comma-separated folders; each one's convert_info.json names its target, e.g.
     ("marn", "embedding"). Shapes must match the config's nets (the error lists the keys).
+    Returns the variables and the targets replaced.
     """
     from jaxpose import convert
 
+    targets = []
     for path in [p.strip() for p in paths.split(",") if p.strip()]:
         converted, info = convert.load_variables(path)
         target = tuple(info["target"])
         variables = convert.graft(variables, converted, target)
+        targets.append(target)
         print(f"initialised {'/'.join(target)} from {path}", flush=True)
-    return variables
+    return variables, targets
 
 
 def load_trained(
