@@ -8,6 +8,7 @@
 #   bash bench/gpu_session.sh fps-min     # PPN, full T=2/4, D=1, B=1/16, fp32, + stages
 #   bash bench/gpu_session.sh train   # a few minutes of configs/synthetic, eval, an overlay
 #   bash bench/gpu_session.sh torch   # the PyTorch baseline of the same nets, vs fps JSON
+#   bash bench/gpu_session.sh learn   # bench/marn_learnability.py variants side by side
 set -uo pipefail
 OUT=${OUT:-bench/results/gpu}
 mkdir -p "$OUT"
@@ -57,6 +58,30 @@ train)
   timeout 90 $py -m jaxpose.predict --checkpoint "$run" --sample 0 --iterations 2 \
     --out "$OUT/overlay.png" --strip "$OUT/strip.png" --json "$OUT/pred.json" 2>&1 \
     | grep -v "^Module\|^   " | tail -5
+  ;;
+learn)
+  # MARN learnability (tiny config, validation scenes) under the settings that issue 13 asks
+  # to decide; small nets leave the GPU idle, so the variants share it (LEARN_PARALLEL at a
+  # time); logs and JSON end in one learn.tgz ($OUT brings back at most 8 files)
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  $py -c "from jaxpose.config import load_config; from jaxpose.train import build_datasets; \
+build_datasets(load_config('configs/tiny'))" 2>&1 | tail -1
+  common="--config configs/tiny --steps ${LEARN_STEPS:-2000} --minutes ${LEARN_MINUTES:-4} \
+    --score-every 500 --score-images 48 train.steps=${LEARN_STEPS:-2000}"
+  run() {  # name, overrides...
+    local name=$1; shift
+    timeout $((${LEARN_MINUTES:-4} * 60 + 150)) $py bench/marn_learnability.py $common \
+      --out "$OUT/learn/$name.json" "$@" > "$OUT/learn/$name.log" 2>&1
+    grep "score @" "$OUT/learn/$name.log" | sed "s/^/$name /"
+  }
+  mkdir -p "$OUT/learn"
+  IFS=';' read -ra variants <<< "${LEARN_VARIANTS:?name overrides;name overrides;...}"
+  par=${LEARN_PARALLEL:-6}
+  for ((k = 0; k < ${#variants[@]}; k += par)); do
+    for v in "${variants[@]:k:par}"; do run $v & done
+    wait
+  done
+  tar czf "$OUT/learn.tgz" -C "$OUT" learn && rm -r "$OUT/learn"
   ;;
 torch)
   # eager and torch.compile back to back, fp32 and bf16 autocast; fixed rendered crops

@@ -1,16 +1,21 @@
-"""Does MARN learn to refine? L_ref against L_ref_input while MARN alone trains on one batch.
+"""Does MARN learn to refine? Trained on the training split, scored on images it never saw.
 
-MARN (PPN untouched) is trained with Adam on L_ref of one fixed batch of a dataset, from
-perturbed ground truth only (`train.marn_gt_fraction=1`), with a new perturbation every step:
-to lower L_ref below L_ref_input (the loss of its input poses) it must read the misalignment
-from the crops; a constant output cannot do it. The ratio L_ref / L_ref_input per window of
-steps, and on held-out perturbations at the end, is the answer (1.0: no refinement learned).
+MARN alone (PPN untouched) trains on fresh batches of the training split (augmented as the
+config says), from perturbed ground truth only (`train.marn_gt_fraction=1`), on the objective
+of `train.py` (`compute_losses`: gamma L_ref + kappa L_orth + the config's L_update and
+L_flow weights; PPN's terms carry no gradient here), with BatchNorm in training mode and the
+optimiser and schedule of `train.make_optimizer`. Every `--score-every` steps it scores
+held-out images (`--score val`: the last `--val-scenes` scenes of the training split, which
+training then leaves out; `--score test`: the test split) in inference mode: each
+ground-truth pose perturbed as in training with fixed keys, then refined. The answer is
+ratio = L_ref / L_ref_input per iteration (1.0: no refinement learned) and ADD(-S) accuracy
+(10 % of the diameter) of the perturbed input and after each iteration.
 
-    python bench/marn_learnability.py --steps 300 --lr 1e-3 [--config configs/tiny]
+    python bench/marn_learnability.py --config configs/tiny --minutes 30 --score test
         [--out bench/results/marn_learnability_cpu.json] [section.field=value ...]
 
-Prints a table and writes JSON. With one fixed perturbation instead (`--fixed`) the same loop
-is the overfit check of `tests/test_train.py::test_marn_overfits_one_batch`.
+Prints a table per score and writes JSON (rewritten after each score, so a run that is cut
+off keeps what it measured).
 """
 
 from __future__ import annotations
@@ -21,87 +26,176 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxpose.config import load_config
+from jaxpose import losses
+from jaxpose.config import load_config, to_dict
+from jaxpose.data.bop import hold_out_scenes
 from jaxpose.data.loader import Loader
-from jaxpose.pipeline import ObjectSet, PoseModel
+from jaxpose.pipeline import ObjectSet, PoseModel, refine
 from jaxpose.train import (
     build_datasets,
     compute_losses,
     device_batch,
     init_key,
     lambdas_for_epoch,
+    make_augment,
+    make_optimizer,
+    total_steps,
+    training_perturbation,
 )
+
+
+def score_fn(model: PoseModel, iterations: int):
+    """jitted (marn_vars, objects, batch, key) -> per-stage ADD(-S) (T + 1, N) m, valid (N,)."""
+
+    @jax.jit
+    def run(marn_vars, objects, batch, key):
+        obj_idx, R, t = batch["obj_idx"], batch["R"], batch["t"]
+        diameter = objects.meshes.diameter[obj_idx]
+        R0, t0 = training_perturbation(key, R, t, diameter, model.cfg)
+        ref = refine(
+            model, marn_vars, objects, batch["image"], batch["K"], R0, t0, obj_idx, iterations
+        )
+        n = obj_idx.size
+        pts = objects.meshes.points[obj_idx].reshape(n, -1, 3)
+        sym = objects.symmetric[obj_idx].reshape(n)
+        R_g, t_g = R.reshape(n, 3, 3), t.reshape(n, 3)
+        d_add = losses.add_distance(
+            jnp.moveaxis(ref.R_iters, 1, 0), jnp.moveaxis(ref.t_iters, 1, 0), R_g, t_g, pts
+        )
+        d_adds = losses.adds_distance(
+            jnp.moveaxis(ref.R_iters, 1, 0), jnp.moveaxis(ref.t_iters, 1, 0), R_g, t_g, pts
+        )
+        dist = jnp.where(sym[None], d_adds, d_add)
+        valid = batch["obj_valid"].reshape(n) & ref.valid
+        return dist, valid, diameter.reshape(n)
+
+    return run
+
+
+def score(run, marn_vars, objects, batches) -> dict:
+    dists, valids, diams = [], [], []
+    for k, batch in enumerate(batches):
+        d, v, diam = jax.device_get(run(marn_vars, objects, batch, jax.random.PRNGKey(10_000 + k)))
+        dists.append(d), valids.append(v), diams.append(diam)
+    d = np.concatenate(dists, axis=1)[:, np.concatenate(valids)]
+    diam = np.concatenate(diams)[np.concatenate(valids)]
+    mean = d.mean(axis=1)
+    return {
+        "instances": int(d.shape[1]),
+        "L_ref_m": mean.tolist(),  # per stage, index 0 = the perturbed input
+        "ratio": (mean[1:] / max(mean[0], 1e-12)).tolist(),
+        "add_s_acc": (100.0 * (d < 0.1 * diam[None]).mean(axis=1)).tolist(),
+    }
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/tiny")
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--batch", type=int, default=4)
-    parser.add_argument("--window", type=int, default=50, help="steps per printed row")
-    parser.add_argument("--held-out", type=int, default=20, help="perturbations scored at the end")
-    parser.add_argument("--fixed", action="store_true", help="one fixed perturbation (overfit)")
+    parser.add_argument("--minutes", type=float, default=30.0, help="training time budget")
+    parser.add_argument("--steps", type=int, default=0, help="stop after this many steps")
+    parser.add_argument("--score", choices=("val", "test"), default="val")
+    parser.add_argument("--val-scenes", type=int, default=1)
+    parser.add_argument("--score-every", type=int, default=250)
+    parser.add_argument("--score-images", type=int, default=32)
+    parser.add_argument("--iterations", type=int, default=2, help="iterations when scoring")
+    parser.add_argument("--window", type=int, default=50, help="steps per training row")
     parser.add_argument("--out", default=None, help="JSON (default bench/results/...)")
     parser.add_argument("overrides", nargs="*", help="config overrides section.field=value")
     args = parser.parse_args(argv)
     out = Path(args.out or f"bench/results/marn_learnability_{jax.default_backend()}.json")
 
-    overrides = ["train.marn_gt_fraction=1.0", "train.train_iterations=1", *args.overrides]
-    cfg = load_config(args.config, overrides)
-    ds, _ = build_datasets(cfg)  # the training split, generated if it is the synthetic one
-    objects = ObjectSet.from_dataset(ds, cfg.loss.num_points)
+    cfg = load_config(args.config, ["train.marn_gt_fraction=1.0", *args.overrides])
+    train_ds, test_ds = build_datasets(cfg)
+    if args.score == "val":
+        train_ds, score_ds = hold_out_scenes(train_ds, args.val_scenes)
+    else:
+        score_ds = test_ds
+    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
-    loader = Loader(ds, batch_size=args.batch, num_classes=objects.num_classes,
-                    max_objects=cfg.data.max_objects, seed=0, num_workers=0)  # fmt: skip
-    batch = device_batch(next(iter(loader)))
-    variables = model.init(init_key(0))
-    marn = variables["marn"]
-    opt = optax.adam(args.lr)
-    lambdas = lambdas_for_epoch(cfg, 0)
+    loader = Loader(train_ds, cfg.train.batch_size, objects.num_classes, cfg.data.max_objects,
+                    seed=cfg.train.seed, augment=make_augment(cfg),
+                    num_workers=cfg.data.num_workers)  # fmt: skip
+    n_score = min(args.score_images, len(score_ds))
+    score_loader = Loader(score_ds, 4, objects.num_classes, cfg.data.max_objects, seed=0,
+                          shuffle=False, num_workers=0, drop_last=False)  # fmt: skip
+    score_batches = [
+        device_batch(b) for _, b in zip(range(-(-n_score // 4)), score_loader, strict=False)
+    ]
 
-    def losses(params, key):
-        v = {**variables, "marn": {**marn, "params": params}}
-        terms = compute_losses(model, v, objects, batch, key, lambdas, train=False)[1][0]
-        return terms["L_ref"], terms["L_ref_input"]
+    steps_per_epoch = max(len(loader), 1)
+    n_steps = args.steps or total_steps(cfg, steps_per_epoch)
+    optimizer = make_optimizer(cfg, steps_per_epoch)
+    variables = model.init(init_key(cfg.train.seed))
+    opt_state = optimizer.init(variables["marn"]["params"])
+    lc = cfg.loss
 
     @jax.jit
-    def step(params, opt_state, key):
-        (l_ref, l_in), grads = jax.value_and_grad(losses, has_aux=True)(params, key)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, l_ref, l_in
+    def step(marn, opt_state, batch, i):
+        key = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), i)
+        warm = lc.orth_warmup_steps
+        orth_scale = jnp.minimum(1.0, i / warm) if warm > 0 else 1.0
 
-    params, opt_state = marn["params"], opt.init(marn["params"])
-    rows, window = [], []
-    t0 = time.perf_counter()
-    print(f"{'steps':>6} {'L_ref mm':>9} {'input mm':>9} {'ratio':>7} {'s':>6}")
-    for i in range(args.steps):
-        key = jax.random.PRNGKey(1000 if args.fixed else 1000 + i)
-        params, opt_state, l_ref, l_in = step(params, opt_state, key)
-        window.append((float(l_ref), float(l_in)))
-        if (i + 1) % args.window == 0 or i + 1 == args.steps:
-            w = np.asarray(window)
-            rows.append({"steps": i + 1, "L_ref_m": float(w[:, 0].mean()),
-                         "L_ref_input_m": float(w[:, 1].mean()),
-                         "ratio": float(np.mean(w[:, 0] / w[:, 1]))})  # fmt: skip
-            r = rows[-1]
-            print(f"{r['steps']:>6} {1e3 * r['L_ref_m']:>9.1f} {1e3 * r['L_ref_input_m']:>9.1f} "
-                  f"{r['ratio']:>7.3f} {time.perf_counter() - t0:>6.0f}", flush=True)  # fmt: skip
-            window = []
-    score = jax.jit(losses)
-    held = np.asarray([[float(x) for x in score(params, jax.random.PRNGKey(5_000_000 + j))]
-                       for j in range(args.held_out)])  # fmt: skip
-    held_ratio = float(np.mean(held[:, 0] / held[:, 1]))
-    print(f"held-out perturbations: ratio {held_ratio:.4f}, L_ref {1e3 * held[:, 0].mean():.1f} "
-          f"mm, input {1e3 * held[:, 1].mean():.1f} mm")  # fmt: skip
-    meta = {"config": args.config, "overrides": overrides, "steps": args.steps, "lr": args.lr,
-            "batch": args.batch, "fixed": args.fixed, "backend": jax.default_backend(),
+        def loss_fn(params):
+            v = {**variables, "marn": {**marn, "params": params}}
+            total, (terms, new_vars) = compute_losses(
+                model, v, objects, batch, key, lambdas_for_epoch(cfg, 0), True, orth_scale
+            )
+            return total, (terms, new_vars["marn"])
+
+        (_, (terms, new_marn)), grads = jax.value_and_grad(loss_fn, has_aux=True)(marn["params"])
+        updates, opt_state = optimizer.update(grads, opt_state, marn["params"])
+        new_marn = {**new_marn, "params": optax.apply_updates(marn["params"], updates)}
+        return new_marn, opt_state, terms
+
+    run = score_fn(model, args.iterations)
+    marn = variables["marn"]
+    meta = {"config": args.config, "cfg": to_dict(cfg), "score": args.score,
+            "train_images": len(train_ds), "score_images": n_score,
+            "backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
             "jax": jax.__version__}  # fmt: skip
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "rows": rows, "held_out_ratio": held_ratio}, indent=1))
+    rows, scores, window = [], [], []
+
+    def do_score(i: int, elapsed: float) -> None:
+        s = score(run, marn, objects, score_batches) | {"steps": i, "s": elapsed}
+        scores.append(s)
+        ratios = " ".join(f"{r:.3f}" for r in s["ratio"])
+        accs = " ".join(f"{a:5.1f}" for a in s["add_s_acc"])
+        print(f"  score @ {i:>5} ({s['instances']} inst, {args.score}): ratio {ratios}   "
+              f"ADD(-S) input..iter {accs}", flush=True)  # fmt: skip
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"meta": meta, "rows": rows, "scores": scores}, indent=1))
+
+    print(f"{'steps':>6} {'L_ref mm':>9} {'input mm':>9} {'ratio':>7} {'L_upd':>7} "
+          f"{'L_flow':>7} {'peak':>7} {'s':>6}")  # fmt: skip
+    t0 = time.perf_counter()
+    do_score(0, 0.0)
+    it, i = iter(loader), 0
+    while i < n_steps and time.perf_counter() - t0 < 60 * args.minutes:
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(loader)
+            continue
+        marn, opt_state, terms = step(marn, opt_state, device_batch(batch), i)
+        i += 1
+        window.append({k: float(v) for k, v in terms.items()})
+        if i % args.window == 0:
+            w = {k: float(np.mean([r.get(k, np.nan) for r in window])) for k in window[0]}
+            w["ratio"] = float(np.mean([r["L_ref"] / max(r["L_ref_input"], 1e-12) for r in window]))
+            rows.append({"steps": i, **w})
+            print(f"{i:>6} {1e3 * w['L_ref']:>9.1f} {1e3 * w['L_ref_input']:>9.1f} "
+                  f"{w['ratio']:>7.3f} {w.get('L_update', 0):>7.3f} {w.get('L_flow', 0):>7.4f} "
+                  f"{w.get('attention_peak', 0):>7.1f} {time.perf_counter() - t0:>6.0f}",
+                  flush=True)  # fmt: skip
+            window = []
+        if i % args.score_every == 0:
+            do_score(i, time.perf_counter() - t0)
+    if not scores or scores[-1]["steps"] != i:
+        do_score(i, time.perf_counter() - t0)
     print(f"wrote {out}")
 
 

@@ -705,3 +705,41 @@ class SceneWriter:
     def __exit__(self, *exc) -> None:
         if exc[0] is None:
             self.close()
+
+
+class Subset:
+    """A view of some samples of a dataset (by index), with the dataset's other attributes
+    (obj_ids, models_info, model_path, ...) passed through."""
+
+    def __init__(self, dataset: Any, indices: Any):
+        self.dataset = dataset
+        self.indices = np.asarray(indices, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> Any:
+        return self.dataset[int(self.indices[i])]
+
+    def image_ids(self) -> list[tuple[int, int]]:
+        ids = self.dataset.image_ids()
+        return [ids[int(i)] for i in self.indices]
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ("dataset", "indices"):  # not set yet (e.g. while unpickling)
+            raise AttributeError(name)
+        return getattr(self.dataset, name)
+
+
+def hold_out_scenes(dataset: Any, num_scenes: int) -> tuple[Subset, Subset]:
+    """(rest, held out): the samples of the last `num_scenes` scene ids apart, e.g. a validation
+    split of a training split that settings are chosen on instead of the test split."""
+    scene_of = np.array([s for s, _ in dataset.image_ids()])
+    scenes = np.unique(scene_of)
+    if not 0 < num_scenes < len(scenes):
+        raise ValueError(
+            f"num_scenes: hold out between 1 and {len(scenes) - 1} of the {len(scenes)} scenes "
+            f"of {getattr(dataset, 'split', 'the split')}, got {num_scenes}"
+        )
+    held = np.isin(scene_of, scenes[-num_scenes:])
+    return Subset(dataset, np.flatnonzero(~held)), Subset(dataset, np.flatnonzero(held))
