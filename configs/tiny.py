@@ -2,10 +2,17 @@
 
     python -m jaxpose.train --config configs/tiny --workdir runs/tiny
 
-Generates `data/synthetic_tiny` (a few hundred small images), trains tiny PPN + MARN
-(1/16 of the channels, 64 x 64 crops, 1,000 model points) for 150 steps and evaluates on the
-held-out synthetic scenes: a few minutes on 2 CPU cores. Expect the losses to fall; accuracy
-of such a short run is low, it proves the loop, not the method.
+Generates `data/synthetic_tiny_240` (10 training scenes x 24 images, 2 held-out scenes,
+240 x 320) and trains tiny PPN + MARN (1/16 of the channels, 64 x 64 zoom-in crops, 1,000
+model points) for 150 steps, then evaluates on the held-out scenes: a few minutes on 2 CPU
+cores. It proves the loop, not the method: such a short run neither detects nor refines yet
+(bench/NOTES.md, "Does MARN learn to refine?").
+
+Beyond the paper, for nets from random weights: zoom-in crops (objects fill the crop whatever
+their size), L_update (MARN's outputs supervised by the ideal update) and L_flow (FlowNetS
+supervised by the true render -> real flow), kappa = 0 (the paper's kappa L_orth dwarfs
+gamma L_ref at init and drives the attention maps to one-hot; measured in issue 13), Adam at
+1e-3 (with direct supervision; L_ref alone needs <= 3e-4).
 """
 
 from jaxpose.config import Config, override
@@ -17,21 +24,28 @@ def get_config() -> Config:
         **{
             "model.ppn_width": 1 / 16,
             "model.marn_width": 1 / 16,
-            "data.root": "data/synthetic_tiny",
-            "data.synthetic_scenes": 4,
-            "data.synthetic_images_per_scene": 16,
-            "data.synthetic_test_scenes": 1,
+            "data.root": "data/synthetic_tiny_240",
+            "data.image_height": 240,
+            "data.image_width": 320,
+            "data.synthetic_scenes": 10,
+            "data.synthetic_images_per_scene": 24,
+            "data.synthetic_test_scenes": 2,
             "data.synthetic_max_objects": 2,
             "data.max_objects": 2,
             "data.num_workers": 1,
             "data.max_eval_images": 8,
             "pipeline.crop_size": 64,
+            "pipeline.crop_mode": "zoom",
+            "pipeline.dc_scale_px": 8.0,
             "pipeline.max_detections": 2,
             "loss.num_points": 1000,
+            "loss.kappa": 0.0,
+            "loss.update_weight": 1.0,
+            "loss.flow_weight": 1.0,
             "train.batch_size": 2,
             "train.steps": 150,
             "train.warmup_steps": 10,
-            "train.learning_rate": 3e-4,
+            "train.learning_rate": 1e-3,
             "train.train_iterations": 1,
             "train.freeze_flow_epochs": 0,
             "train.log_every": 10,
