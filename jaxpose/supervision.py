@@ -38,21 +38,20 @@ def ideal_update(
     t: Array,
     R_gt: Array,
     t_gt: Array,
-    K: Array,
-    scale: Array,
+    K_crop: Array,
     zoom: bool,
 ) -> dict[str, Array]:
     """MARN outputs that move (R, t) to (R_gt, t_gt), before any clamp.
 
-    R, R_gt (..., 3, 3); t, t_gt (..., 3) metres; K (..., 3, 3) of the image; scale (...)
-    crop pixels per image pixel. Returns dq (..., 4) (w >= 0), dc_px (..., 2) crop pixels,
-    dz (...) metres (fixed crops) or log(t_z,gt / t_z) (zoom crops, `zoom=True`).
+    R, R_gt (..., 3, 3); t, t_gt (..., 3) metres; K_crop (..., 3, 3) of the crop MARN saw (its
+    pixels are the centre head's unit). Returns dq (..., 4) (w >= 0), dc_px (..., 2) crop
+    pixels, dz (...) metres (fixed crops) or log(t_z,gt / t_z) (zoom crops, `zoom=True`).
     """
-    dq, dc_img, dt_z = relative_pose_targets(R, t, R_gt, t_gt, K)
+    dq, dc_px, dt_z = relative_pose_targets(R, t, R_gt, t_gt, K_crop)
     z = jnp.maximum(t[..., 2], 1e-6)
     z_gt = jnp.maximum(t_gt[..., 2], 1e-6)
     dz = jnp.log(z_gt / z) if zoom else dt_z
-    return {"dq": dq, "dc_px": dc_img * scale[..., None], "dz": dz}
+    return {"dq": dq, "dc_px": dc_px, "dz": dz}
 
 
 def _huber(x: Array) -> Array:

@@ -271,7 +271,7 @@ def compute_losses(
         terms["orth"] = orth_scale * losses.orth_loss(
             ref.attention, mask=jnp.broadcast_to(mask, (iters, n))
         )
-        terms |= marn_supervision(model, objects, ref.records, R_g, t_g, K, obj_idx, sym, mask)
+        terms |= marn_supervision(model, objects, ref.records, R_g, t_g, obj_idx, sym, mask)
         diagnostics = {  # not part of L_total
             # the same loss on MARN's input poses: L_ref below it means the refinement helps
             "L_ref_input": jax.lax.stop_gradient(per_stage[0]),
@@ -303,7 +303,6 @@ def marn_supervision(
     records: Any,
     R_gt: jax.Array,
     t_gt: jax.Array,
-    K: jax.Array,
     obj_idx: jax.Array,
     symmetric: jax.Array,
     mask: jax.Array,
@@ -312,17 +311,15 @@ def marn_supervision(
     `loss.flow_weight` > 0 and the variant has a flow net, L_flow (`jaxpose.supervision`).
 
     records: the refinement's StepRecord stacked over T iterations of N instances; R_gt
-    (N, 3, 3), t_gt (N, 3); K (B, 3, 3); obj_idx (B, D); symmetric, mask (N,).
+    (N, 3, 3), t_gt (N, 3); obj_idx (B, D); symmetric, mask (N,).
     """
     p, lc = model.cfg.pipeline, model.cfg.loss
     T, n = records.scale.shape
-    b, d = obj_idx.shape
     zoom = p.crop_mode == "zoom"
-    K_inst = jnp.broadcast_to(K[:, None], (b, d, 3, 3)).reshape(n, 3, 3)
     every = lambda x: jnp.broadcast_to(x[None], (T, *x.shape))  # noqa: E731  (N, ...) -> (T, N, ...)
     target = jax.lax.stop_gradient(
         supervision.ideal_update(
-            records.R, records.t, every(R_gt), every(t_gt), every(K_inst), records.scale, zoom
+            records.R, records.t, every(R_gt), every(t_gt), records.K_crop, zoom
         )
     )
     masks = every(mask) & records.valid
@@ -333,7 +330,7 @@ def marn_supervision(
             every(symmetric),
             masks,
             dc_unit_px=p.dc_scale_px,
-            dz_unit=p.dz_log_scale if zoom else p.dt_z_scale_m,
+            dz_unit=model.marn.dz_scale,
             max_dc_px=p.max_dc_px,
             max_dz=MAX_DZ_LOG if zoom else p.max_dt_z_m,
         )

@@ -37,7 +37,10 @@ def test_ideal_update_through_bounded_update_reaches_the_ground_truth():
     for mode in ("fixed", "zoom"):
         cfg = override(Config(), **{"pipeline.crop_mode": mode, "pipeline.max_dc_px": 1e4,
                                     "pipeline.max_dt_z_m": 1.0})  # fmt: skip
-        out = supervision.ideal_update(R, t, R_gt, t_gt, K, scale, zoom=mode == "zoom")
+        # a crop of that scale; its top-left corner (principal point) does not change a shift
+        K_crop = K * np.stack([scale, scale, np.ones(n, np.float32)], -1)[..., None]
+        K_crop[:, :2, 2] -= np.array([37.0, -12.5], np.float32)
+        out = supervision.ideal_update(R, t, R_gt, t_gt, K_crop, zoom=mode == "zoom")
         # float64 reference of the image-space centre shift, then in crop pixels
         c = (K_NP @ t.T).T
         c_gt = (K_NP @ t_gt.T).T
@@ -54,7 +57,7 @@ def test_update_loss_is_zero_at_the_ideal_and_ignores_symmetric_rotation():
     n = 6
     R, t, R_gt, t_gt = _poses(n, 2)
     K = np.broadcast_to(K_NP, (n, 3, 3))
-    target = supervision.ideal_update(R, t, R_gt, t_gt, K, jnp.ones(n), zoom=True)
+    target = supervision.ideal_update(R, t, R_gt, t_gt, K, zoom=True)
     kw = dict(dc_unit_px=8.0, dz_unit=0.1, max_dc_px=1e4, max_dz=MAX_DZ_LOG)
     sym = np.zeros(n, bool)
     mask = np.ones(n, bool)
