@@ -43,6 +43,7 @@ from jaxpose.train import (
     lambdas_for_epoch,
     make_augment,
     make_optimizer,
+    orth_scale,
     total_steps,
     training_perturbation,
 )
@@ -131,18 +132,15 @@ def main(argv=None) -> None:
     optimizer = make_optimizer(cfg, steps_per_epoch)
     variables = model.init(init_key(cfg.train.seed))
     opt_state = optimizer.init(variables["marn"]["params"])
-    lc = cfg.loss
 
     @jax.jit
     def step(marn, opt_state, batch, i):
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), i)
-        warm = lc.orth_warmup_steps
-        orth_scale = jnp.minimum(1.0, i / warm) if warm > 0 else 1.0
 
         def loss_fn(params):
             v = {**variables, "marn": {**marn, "params": params}}
             total, (terms, new_vars) = compute_losses(
-                model, v, objects, batch, key, lambdas_for_epoch(cfg, 0), True, orth_scale
+                model, v, objects, batch, key, lambdas_for_epoch(cfg, 0), True, orth_scale(cfg, i)
             )
             return total, (terms, new_vars["marn"])
 

@@ -370,6 +370,12 @@ def _apply_train(module, variables, x, train):
     return module.apply(variables, x, train=train), variables
 
 
+def orth_scale(cfg: Config, step: jax.Array) -> jax.Array | float:
+    """The factor of kappa at `step`: a linear ramp over `loss.orth_warmup_steps` (0: none)."""
+    warm = cfg.loss.orth_warmup_steps
+    return jnp.minimum(1.0, step / warm) if warm > 0 else 1.0
+
+
 def make_train_step(model: PoseModel, optimizer: optax.GradientTransformation, seed: int):
     """The pure step: (state, objects, batch, lambdas, flow_trainable) -> (state, metrics).
 
@@ -380,9 +386,6 @@ def make_train_step(model: PoseModel, optimizer: optax.GradientTransformation, s
     def train_step(state: TrainState, objects: ObjectSet, batch, lambdas, flow_trainable):
         key = jax.random.fold_in(jax.random.PRNGKey(seed), state.step)
 
-        warm = model.cfg.loss.orth_warmup_steps
-        orth_scale = jnp.minimum(1.0, state.step / warm) if warm > 0 else 1.0
-
         def loss_fn(params):
             return compute_losses(
                 model,
@@ -391,7 +394,7 @@ def make_train_step(model: PoseModel, optimizer: optax.GradientTransformation, s
                 batch,
                 key,
                 lambdas,
-                orth_scale=orth_scale,
+                orth_scale=orth_scale(model.cfg, state.step),
             )
 
         (total, (terms, new_vars)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
