@@ -67,11 +67,12 @@ learn)
   $py -c "from jaxpose.config import load_config; from jaxpose.train import build_datasets; \
 build_datasets(load_config('configs/tiny'))" 2>&1 | tail -1
   common="--config configs/tiny --steps ${LEARN_STEPS:-2000} --minutes ${LEARN_MINUTES:-4} \
-    --score-every 500 --score-images 48 train.steps=${LEARN_STEPS:-2000}"
+    --score-every ${LEARN_SCORE_EVERY:-500} --score-images 48"
   run() {  # name, overrides...
     local name=$1; shift
     timeout $((${LEARN_MINUTES:-4} * 60 + 150)) $py bench/marn_learnability.py $common \
-      --out "$OUT/learn/$name.json" "$@" > "$OUT/learn/$name.log" 2>&1
+      --out "$OUT/learn/$name.json" train.steps=${LEARN_STEPS:-2000} "$@" \
+      > "$OUT/learn/$name.log" 2>&1
     grep "score @" "$OUT/learn/$name.log" | sed "s/^/$name /"
   }
   mkdir -p "$OUT/learn"
