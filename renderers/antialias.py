@@ -30,6 +30,19 @@ lies from the pixel centres, which makes the image a continuous function of the 
 4. A coverage channel (1 where a triangle is visible, 0 elsewhere) blended the same way is the
    soft mask.
 
+Near plane. A triangle clipped at the near plane (``raster.py``) is walked in homogeneous
+coordinates (``kernels.clipped_exit``): its visible part is bounded by its three edges and by the
+*clip edge*, where it meets the plane. The clip edge is not an object edge, so a walk that leaves
+over it ends without a crossing: pixels along a clip edge are not blended and get no silhouette
+gradient. The image is discontinuous there (a hard cut, as in a ray caster clipped at the same
+plane), and the gradient ignores how the cut moves with the pose; pixels inside a clipped
+triangle keep their exact shading and depth gradients (``interpolate.py``). Mesh edges that
+cross the plane stay silhouettes where they are: t and its gradient come from the line they
+project to, s(X) = <(X, 1), h_a x h_b> with the homogeneous vertices h (``crossing_grad_hom``),
+so the gradient reaches the end nearer than the plane too; the fold test for an edge with a
+vertex nearer than the plane compares the sides of the plane through the camera centre and
+the edge, which is the screen-space test when every vertex lies beyond the plane.
+
 Interior edges between triangles of the same smooth surface are not silhouettes and get no
 blending; creases with a colour jump (e.g. box faces) are not antialiased either. The pair test
 only sees silhouettes that pass between two pixel centres of different triangle ids, so details
@@ -66,10 +79,34 @@ def _gather_rows(table, idx):
     return jax.vmap(lambda tb, ib: tb[ib])(table, idx)
 
 
-def _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
+def _clipped_exits(h, pf, po, near):
+    """``kernels.clipped_exit`` for h (B, Np, 3 verts, 3), pf / po (B, Np, 2): (found, t, k)
+    with k = 3 for the clip edge."""
+    c = jnp.cross(h[..., [1, 2, 0], :], h[..., [2, 0, 1], :])  # edge k: h_{k+1} x h_{k+2}
+    det = jnp.sum(h[..., 0, :] * c[..., 0, :], -1)
+    sg = jnp.where(det < 0.0, -1.0, 1.0)
+
+    def side(p):
+        p3 = jnp.concatenate([p, jnp.ones_like(p[..., :1])], -1)[..., None, :]
+        lin = sg[..., None] * jnp.sum(p3 * c, -1)
+        clip = sg * det - near * jnp.sum(lin, -1)
+        return jnp.concatenate([lin, clip[..., None]], -1)
+
+    lf, lo = side(pf), side(po)
+    cand = (lo < 0.0) & (lf >= 0.0) & (det != 0.0)[..., None]
+    tk = jnp.where(cand, lf / jnp.where(cand, lf - lo, 1.0), 2.0)
+    k = jnp.argmin(tk, axis=-1)
+    t = jnp.take_along_axis(tk, k[..., None], -1)[..., 0]
+    return jnp.any(cand, axis=-1) & (t <= 1.0) & (k != 3), t, jnp.minimum(k, 2)
+
+
+def _pair_crossings(
+    tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx, verts_hom=None, near=0.0
+):
     """Silhouette crossings of pairs P -> Q: (hit bool, t float, front_is_p bool), each (B, Np).
 
     p_yx, q_yx: (Np, 2) int pixel coordinates. faces_b, nbr_b, opp_b: (B, F, 3) per crop.
+    verts_hom, near: clipping at the near plane (module docstring); None: no clipping.
     """
     num_b = tri_id.shape[0]
     tp = tri_id[:, p_yx[:, 0], p_yx[:, 1]]
@@ -90,10 +127,13 @@ def _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
     active = (tp != tq) & ~((tp >= 0) & (tq >= 0) & shared)
     xy = verts_scr[..., :2]
 
+    def gather_verts(table, idx):
+        return _gather_rows(table, idx.reshape(num_b, -1)).reshape(*idx.shape, table.shape[-1])
+
     def step(_, carry):
         cur, active, hit, t_hit = carry
         fi = _gather_rows(faces_b, cur)  # (B, Np, 3)
-        v = _gather_rows(xy, fi.reshape(num_b, -1)).reshape(*fi.shape, 2)
+        v = gather_verts(xy, fi)
         ks = jnp.arange(3)
         a, b, c = v[..., (ks + 1) % 3, :], v[..., (ks + 2) % 3, :], v
         sc = _edge_fn(a, b, c)
@@ -105,6 +145,13 @@ def _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
         k = jnp.argmin(tk, axis=-1)
         t_best = jnp.take_along_axis(tk, k[..., None], -1)[..., 0]
         found = jnp.any(cand, axis=-1) & (t_best <= 1.0)
+        if verts_hom is not None:
+            clipped = ~jnp.all(gather_verts(verts_scr, fi)[..., 2] > 0.0, axis=-1)
+            h = gather_verts(verts_hom, fi)
+            found_h, t_h, k_h = _clipped_exits(h, pf, po, near)
+            found = jnp.where(clipped, found_h, found)
+            t_best = jnp.where(clipped, t_h, t_best)
+            k = jnp.where(clipped, k_h, k)
         n = jnp.take_along_axis(_gather_rows(nbr_b, cur), k[..., None], -1)[..., 0]
         d = jnp.take_along_axis(_gather_rows(opp_b, cur), k[..., None], -1)[..., 0]
         vd = _gather_rows(verts_scr, jnp.maximum(d, 0))
@@ -112,7 +159,18 @@ def _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p_yx, q_yx):
         bk = jnp.take_along_axis(b, k[..., None, None], -2)[..., 0, :]
         sck = jnp.take_along_axis(sc, k[..., None], -1)[..., 0]
         fold = _edge_fn(ak, bk, vd[..., :2]) * sck > 0.0
-        silhouette = (n < 0) | (vd[..., 2] <= 0.0) | fold
+        unusable = vd[..., 2] <= 0.0
+        if verts_hom is not None:
+            hd = _gather_rows(verts_hom, jnp.maximum(d, 0))
+            hk = [
+                jnp.take_along_axis(h, ((k + j) % 3)[..., None, None], -2)[..., 0, :]
+                for j in (1, 2, 0)
+            ]
+            normal = jnp.cross(hk[0], hk[1])
+            fold_h = jnp.sum(hk[2] * normal, -1) * jnp.sum(hd * normal, -1) > 0.0
+            fold = jnp.where(unusable | clipped, fold_h, fold)
+            unusable = unusable & ~(hd[..., 2] < near)
+        silhouette = (n < 0) | unusable | fold
         go_on = active & found & (n != to)
         new_hit = go_on & silhouette
         hit = hit | new_hit
@@ -136,6 +194,8 @@ def antialias_reference(
     neighbors: jax.Array,
     opposite: jax.Array,
     obj_idx: jax.Array,
+    verts_hom: jax.Array | None = None,
+    near_m: float = 0.01,
 ) -> jax.Array:
     """Pure-JAX ``antialias``; same arguments and results."""
     image = jnp.concatenate([color, coverage[..., None]], -1)
@@ -146,7 +206,9 @@ def antialias_reference(
     def pairs(ph, pw, step):
         ys, xs = jnp.meshgrid(jnp.arange(ph), jnp.arange(pw), indexing="ij")
         p = jnp.stack([ys.reshape(-1), xs.reshape(-1)], -1)
-        res = _pair_crossings(tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p, p + step)
+        res = _pair_crossings(
+            tri_id, zbuf, verts_scr, faces_b, nbr_b, opp_b, p, p + step, verts_hom, near_m
+        )
         return [a.reshape(num_b, ph, pw) for a in res]
 
     horiz = pairs(height, width - 1, jnp.array([[0, 1]]))
@@ -179,19 +241,19 @@ def antialias_reference(
 
 
 @jax.custom_vjp
-def _blend_warp(color, cov, verts_scr, pair_t, pair_edge):
+def _blend_warp(color, cov, verts_scr, verts_hom, pair_t, pair_edge):
     return interop.antialias_fwd_ffi(color, cov, pair_t, pair_edge)
 
 
-def _blend_fwd(color, cov, verts_scr, pair_t, pair_edge):
+def _blend_fwd(color, cov, verts_scr, verts_hom, pair_t, pair_edge):
     out = interop.antialias_fwd_ffi(color, cov, pair_t, pair_edge)
-    return out, (color, cov, verts_scr, pair_t, pair_edge)
+    return out, (color, cov, verts_scr, verts_hom, pair_t, pair_edge)
 
 
 def _blend_bwd(res, g):
-    color, cov, verts_scr, pair_t, pair_edge = res
+    color, cov, verts_scr, verts_hom, pair_t, pair_edge = res
     g_color, g_cov = g
-    g_verts, g_color, g_cov = interop.antialias_bwd_ffi(
+    g_verts, g_hom, g_color, g_cov = interop.antialias_bwd_ffi(
         color,
         cov,
         pair_t,
@@ -199,8 +261,9 @@ def _blend_bwd(res, g):
         verts_scr,
         g_color.astype(jnp.float32),
         g_cov.astype(jnp.float32),
+        verts_hom,
     )
-    return g_color, g_cov, g_verts, None, None
+    return g_color, g_cov, g_verts, g_hom, None, None
 
 
 _blend_warp.defvjp(_blend_fwd, _blend_bwd)
@@ -216,6 +279,8 @@ def antialias(
     neighbors: jax.Array,
     opposite: jax.Array,
     obj_idx: jax.Array,
+    verts_hom: jax.Array | None = None,
+    near_m: float = 0.01,
 ) -> tuple[jax.Array, jax.Array]:
     """Blend colours and coverage across silhouette edges (see module docstring).
 
@@ -226,9 +291,14 @@ def antialias(
       verts_scr: (B, V, 3) float32 screen vertices, differentiable in (x, y).
       faces, neighbors, opposite: (O, F, 3) int32 (``MeshBatch.faces`` / ``face_neighbors`` /
         ``face_opposite``); obj_idx (B,) int32.
+      verts_hom, near_m: what ``raster.rasterize`` clipped with (verts_hom (B, V, 3) float32,
+        differentiable); None: it did not clip.
     Returns:
       color (B, H, W, 3), coverage (B, H, W): antialiased (the soft mask from the coverage).
     """
+    near = near_m
+    if verts_hom is None:
+        verts_hom, near = jax.lax.stop_gradient(verts_scr), interop.NO_CLIP
     pair_t, pair_edge = interop.silhouette_pairs_ffi(
         tri_id,
         jax.lax.stop_gradient(zbuf),
@@ -237,7 +307,14 @@ def antialias(
         neighbors,
         opposite,
         obj_idx,
+        jax.lax.stop_gradient(verts_hom),
+        near,
     )
     return _blend_warp(
-        color.astype(jnp.float32), coverage.astype(jnp.float32), verts_scr, pair_t, pair_edge
+        color.astype(jnp.float32),
+        coverage.astype(jnp.float32),
+        verts_scr,
+        verts_hom,
+        pair_t,
+        pair_edge,
     )

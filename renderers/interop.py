@@ -20,7 +20,14 @@ import warp as wp
 
 from renderers import kernels
 
+# Warp's INFO lines (its init banner, a line per module load) would open every command; its
+# warnings still show. Not this one, printed by its C library with no setting to turn it off:
+# "Could not find or load the NVIDIA CUDA driver" on a machine without one.
+if wp.config.log_level == wp.LOG_INFO:  # Warp's default: a level the user chose stays
+    wp.config.log_level = wp.LOG_WARNING
+
 _FAR = 3.0e38  # initial z-buffer value
+NO_CLIP = float("-inf")  # near plane that turns clipping off (see kernels.py)
 
 
 @functools.cache
@@ -59,109 +66,126 @@ def rasterize_ffi(
     num_objects: int,
     height: int,
     width: int,
+    hom: jax.Array | None = None,
+    near: float = NO_CLIP,
 ) -> tuple[jax.Array, jax.Array]:
     """verts (B, V, 3) float32, faces (O, F, 3) int32, obj_idx (B,) int32, cull (B,) float32 ->
-    (tri_id (B, H, W) int32 with -1 empty, zbuf (B, H, W) float32 with 3e38 empty)."""
+    (tri_id (B, H, W) int32 with -1 empty, zbuf (B, H, W) float32 with 3e38 empty). hom
+    (B, V, 3) float32 and near (metres) clip at the near plane; without them, no clipping."""
+    hom = verts if hom is None else hom
 
-    def run(verts, faces, obj_idx, cull, cpu):
+    def run(verts, hom, faces, obj_idx, cull, cpu):
         num_b, num_f = verts.shape[0], faces.shape[1]
         zbuf = jnp.full((num_b, height, width), _FAR, jnp.float32)
         tri = jnp.full((num_b, height, width), -1, jnp.int32)
         call = _ffi("rasterize", 2, ("zbuf", "tri_id"))
-        common = (verts, faces, obj_idx, cull, num_b, num_objects)
+        common = (verts, hom, faces, obj_idx, cull, float(near), num_b, num_objects)
         if cpu:
             return call(*common, num_f, kernels.MODE_SERIAL, zbuf, tri, launch_dims=(num_b, 1))
         for mode in (kernels.MODE_DEPTH, kernels.MODE_ID):
             zbuf, tri = call(*common, 1, mode, zbuf, tri, launch_dims=(num_b, num_f))
         return zbuf, tri
 
-    zbuf, tri = _by_platform(run, verts, faces, obj_idx, cull)
+    zbuf, tri = _by_platform(run, verts, hom, faces, obj_idx, cull)
     return tri, zbuf
 
 
-def interpolate_fwd_ffi(tri_id, verts, faces, obj_idx, attrs):
-    """-> (out (B, H, W, C), depth (B, H, W)); attrs (O, V, C) float32."""
+def interpolate_fwd_ffi(tri_id, verts, faces, obj_idx, attrs, hom=None):
+    """-> (out (B, H, W, C), depth (B, H, W)); attrs (O, V, C) float32; hom (B, V, 3) is read
+    for clipped triangles only (None: there are none)."""
+    hom = verts if hom is None else hom
 
-    def run(tri_id, verts, faces, obj_idx, attrs, cpu):
+    def run(tri_id, verts, hom, faces, obj_idx, attrs, cpu):
         chunk, launch = _pixel_launch(tri_id.shape, cpu)
         return _ffi("interpolate_fwd", 2)(
-            tri_id, verts, faces, obj_idx, attrs, tri_id.shape[0], attrs.shape[0], chunk,
+            tri_id, verts, hom, faces, obj_idx, attrs, tri_id.shape[0], attrs.shape[0], chunk,
             launch_dims=launch,
             output_dims={"out": (*tri_id.shape, attrs.shape[2]), "depth": tri_id.shape},
         )  # fmt: skip
 
-    out, depth = _by_platform(run, tri_id, verts, faces, obj_idx, attrs)
+    out, depth = _by_platform(run, tri_id, verts, hom, faces, obj_idx, attrs)
     return out, depth
 
 
-def interpolate_bwd_ffi(tri_id, verts, faces, obj_idx, attrs, g_out, g_depth):
-    """-> g_verts (B, V, 3)."""
+def interpolate_bwd_ffi(tri_id, verts, faces, obj_idx, attrs, g_out, g_depth, hom=None):
+    """-> (g_verts (B, V, 3), g_hom (B, V, 3))."""
+    hom = verts if hom is None else hom
 
-    def run(tri_id, verts, faces, obj_idx, attrs, g_out, g_depth, cpu):
+    def run(tri_id, verts, hom, faces, obj_idx, attrs, g_out, g_depth, cpu):
         chunk, launch = _pixel_launch(tri_id.shape, cpu)
         g_verts = jnp.zeros(verts.shape, jnp.float32)
-        (g_verts,) = _ffi("interpolate_bwd", 1, ("g_verts",))(
-            tri_id, verts, faces, obj_idx, attrs, g_out, g_depth, tri_id.shape[0],
-            attrs.shape[0], chunk, g_verts,
+        g_hom = jnp.zeros(verts.shape, jnp.float32)
+        return _ffi("interpolate_bwd", 2, ("g_verts", "g_hom"))(
+            tri_id, verts, hom, faces, obj_idx, attrs, g_out, g_depth, tri_id.shape[0],
+            attrs.shape[0], chunk, g_verts, g_hom,
             launch_dims=launch,
         )  # fmt: skip
-        return g_verts
 
-    (g_verts,) = _by_platform(run, tri_id, verts, faces, obj_idx, attrs, g_out, g_depth)
-    return g_verts
+    g_verts, g_hom = _by_platform(run, tri_id, verts, hom, faces, obj_idx, attrs, g_out, g_depth)
+    return g_verts, g_hom
 
 
-def shade_fwd_ffi(tri_id, verts, faces, obj_idx, mesh_args, light, shading, background):
+def shade_fwd_ffi(tri_id, verts, faces, obj_idx, mesh_args, light, shading, background, hom=None):
     """-> (rgb (B, H, W, 3), depth (B, H, W)); mesh_args = (colors, normals, uvs, textures,
-    tex_hw, has_tex); see kernels.shade_fwd for the layouts."""
+    tex_hw, has_tex); see kernels.shade_fwd for the layouts; hom as in interpolate_fwd_ffi."""
     bg_per_crop = int(background.shape[0] > 1)
+    hom = verts if hom is None else hom
 
-    def run(tri_id, verts, faces, obj_idx, mesh_args, light, shading, background, cpu):
+    def run(tri_id, verts, hom, faces, obj_idx, mesh_args, light, shading, background, cpu):
         chunk, launch = _pixel_launch(tri_id.shape, cpu)
         return _ffi("shade_fwd", 2)(
-            tri_id, verts, faces, obj_idx, *mesh_args, light, shading, background,
+            tri_id, verts, hom, faces, obj_idx, *mesh_args, light, shading, background,
             tri_id.shape[0], mesh_args[0].shape[0], bg_per_crop, chunk,
             launch_dims=launch,
             output_dims={"out": tri_id.shape, "depth": tri_id.shape},
         )  # fmt: skip
 
-    args = (tri_id, verts, faces, obj_idx, mesh_args, light, shading, background)
+    args = (tri_id, verts, hom, faces, obj_idx, mesh_args, light, shading, background)
     rgb, depth = _by_platform(run, *args)
     return rgb, depth
 
 
-def shade_bwd_ffi(tri_id, verts, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth):
-    """-> (g_verts (B, V, 3), g_light (B, 3))."""
+def shade_bwd_ffi(
+    tri_id, verts, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth, hom=None
+):
+    """-> (g_verts (B, V, 3), g_hom (B, V, 3), g_light (B, 3))."""
+    hom = verts if hom is None else hom
 
-    def run(tri_id, verts, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth, cpu):
+    def run(tri_id, verts, hom, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth, cpu):
         chunk, launch = _pixel_launch(tri_id.shape, cpu)
         g_verts = jnp.zeros(verts.shape, jnp.float32)
-        g_verts, g_light = _ffi("shade_bwd", 2, ("g_verts",))(
-            tri_id, verts, faces, obj_idx, *mesh_args, light, shading, g_rgb, g_depth,
-            tri_id.shape[0], mesh_args[0].shape[0], chunk, g_verts,
+        g_hom = jnp.zeros(verts.shape, jnp.float32)
+        g_verts, g_hom, g_light = _ffi("shade_bwd", 3, ("g_verts", "g_hom"))(
+            tri_id, verts, hom, faces, obj_idx, *mesh_args, light, shading, g_rgb, g_depth,
+            tri_id.shape[0], mesh_args[0].shape[0], chunk, g_verts, g_hom,
             launch_dims=launch,
             output_dims={"g_light": launch},
         )  # fmt: skip
-        return g_verts, jnp.sum(g_light, axis=(1, 2))
+        return g_verts, g_hom, jnp.sum(g_light, axis=(1, 2))
 
-    args = (tri_id, verts, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth)
-    g_verts, g_light = _by_platform(run, *args)
-    return g_verts, g_light
+    args = (tri_id, verts, hom, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth)
+    g_verts, g_hom, g_light = _by_platform(run, *args)
+    return g_verts, g_hom, g_light
 
 
-def silhouette_pairs_ffi(tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx):
-    """-> (pair_t (B, H, W, 2) float32, pair_edge (B, H, W, 2, 3) int32); see kernels.py."""
+def silhouette_pairs_ffi(
+    tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx, hom=None, near=NO_CLIP
+):
+    """-> (pair_t (B, H, W, 2) float32, pair_edge (B, H, W, 2, 3) int32); see kernels.py. hom
+    and near as in rasterize_ffi (the same values)."""
+    hom = verts if hom is None else hom
 
-    def run(tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx, cpu):
+    def run(tri_id, zbuf, verts, hom, faces, neighbors, opposite, obj_idx, cpu):
         chunk, launch = _pixel_launch(tri_id.shape, cpu)
         return _ffi("silhouette_pairs", 2)(
-            tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx, tri_id.shape[0],
-            faces.shape[0], chunk,
+            tri_id, zbuf, verts, hom, float(near), faces, neighbors, opposite, obj_idx,
+            tri_id.shape[0], faces.shape[0], chunk,
             launch_dims=launch,
             output_dims={"pair_t": (*tri_id.shape, 2), "pair_edge": (*tri_id.shape, 2)},
         )  # fmt: skip
 
-    pair_t, pair_edge = _by_platform(run, tri_id, zbuf, verts, faces, neighbors, opposite, obj_idx)
+    args = (tri_id, zbuf, verts, hom, faces, neighbors, opposite, obj_idx)
+    pair_t, pair_edge = _by_platform(run, *args)
     return pair_t, pair_edge
 
 
@@ -180,19 +204,20 @@ def antialias_fwd_ffi(color, cov, pair_t, pair_edge):
     return out_color, out_cov
 
 
-def antialias_bwd_ffi(color, cov, pair_t, pair_edge, verts, g_color, g_cov):
-    """-> (g_verts (B, V, 3), g_color (B, H, W, 3), g_cov (B, H, W))."""
+def antialias_bwd_ffi(color, cov, pair_t, pair_edge, verts, g_color, g_cov, hom=None):
+    """-> (g_verts (B, V, 3), g_hom (B, V, 3), g_color (B, H, W, 3), g_cov (B, H, W))."""
+    hom = verts if hom is None else hom
 
-    def run(color, cov, pair_t, pair_edge, verts, g_color, g_cov, cpu):
+    def run(color, cov, pair_t, pair_edge, verts, hom, g_color, g_cov, cpu):
         chunk, launch = _pixel_launch(cov.shape, cpu)
         g_verts = jnp.zeros(verts.shape, jnp.float32)
-        return _ffi("antialias_bwd", 3, ("g_verts",))(
-            color, cov, pair_t, pair_edge, verts, g_color, g_cov, chunk, g_verts,
+        g_hom = jnp.zeros(verts.shape, jnp.float32)
+        return _ffi("antialias_bwd", 4, ("g_verts", "g_hom"))(
+            color, cov, pair_t, pair_edge, verts, hom, g_color, g_cov, chunk, g_verts, g_hom,
             launch_dims=launch,
             output_dims={"g_color": cov.shape, "g_cov": cov.shape},
         )  # fmt: skip
 
-    g_verts, g_color, g_cov = _by_platform(
-        run, color, cov, pair_t, pair_edge, verts, g_color, g_cov
-    )
-    return g_verts, g_color, g_cov
+    args = (color, cov, pair_t, pair_edge, verts, hom, g_color, g_cov)
+    g_verts, g_hom, g_color, g_cov = _by_platform(run, *args)
+    return g_verts, g_hom, g_color, g_cov

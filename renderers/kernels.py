@@ -2,7 +2,13 @@
 
 Array layouts (B crops, O objects, V / F padded vertex / face counts, H x W pixels, C channels):
   verts (B, V) vec3: screen-space vertices (x_px, y_px, z_cam_m), finite; z <= 0 marks an
-      invalid vertex (behind the near plane), and every triangle touching one is skipped.
+      invalid vertex (nearer than the near plane, or unusable).
+  hom (B, V) vec3: the same vertices in homogeneous form (u, v, z_cam_m) = (K x_cam)[:2],
+      z_cam, finite. An invalid vertex with hom z < ``near`` is *near*: triangles touching it
+      are cut at z_cam = near (clipped), not skipped; any other invalid vertex has hom z >=
+      near (``raster.homogeneous_vertices`` writes near there) and its triangles are skipped.
+      near = -inf turns clipping off (the behaviour before clipping: skip every triangle with
+      an invalid vertex).
   faces, neighbors, opposite (O, F) vec3i: see ``mesh.mesh_topology``; faces (0, 0, 0) are
       padding and skipped as degenerate.
   obj_idx (B,) int32; tri_id (B, H, W) int32 (-1 empty); zbuf (B, H, W) float32 metres.
@@ -18,6 +24,17 @@ row, a whole mesh); on CUDA chunk = 1 (one thread per pixel / triangle).
 Under ``jax.vmap`` the FFI layer folds the vmapped axes into the leading axis of every array
 (each input is broadcast), so crop ``b`` reads mesh rows ``(b // num_crops) * num_objects +
 obj_idx[b]``; ``num_crops`` and ``num_objects`` are the unbatched sizes passed as scalars.
+
+Near-plane clipping. A triangle whose vertices are all valid takes the paths it always took
+(screen-space edge functions and barycentrics; same results bit for bit). One with near vertices
+(a *clipped* triangle) is cut in camera space into one triangle or a quad (two triangles) and
+rasterised with its own id; where an edge meets the plane is computed from the edge's endpoints
+in vertex-index order, so the two triangles of a shared edge get the same point and no crack.
+Per pixel, a clipped triangle's perspective-correct weights and depth, its edges in the
+silhouette walk and the adjoints of all of these use ``hom`` (``hom_weights``,
+``clipped_exit``), valid for vertices on either side of the plane; the gradient goes to
+``hom``. The clip edge (the triangle's cut at the plane) is not an object edge: the silhouette
+walk stops there without a crossing, so it is not antialiased and gets no gradient.
 
 The adjoint kernels are written by hand (module option ``enable_backward`` is off); the maths is
 in the docstrings of ``interpolate.py`` and ``antialias.py``, whose JAX reference versions the
@@ -131,12 +148,118 @@ def raster_triangle(
                     wp.atomic_max(tri_id, b, y, x, f)
 
 
+@wp.func
+def raster_screen(
+    mode: int,
+    b: int,
+    f: int,
+    v0: wp.vec3,
+    v1: wp.vec3,
+    v2: wp.vec3,
+    cull: float,
+    zbuf: wp.array3d(dtype=float),
+    tri_id: wp.array3d(dtype=wp.int32),
+):
+    """Rasterise screen triangle (v0, v1, v2) (all z > 0) as triangle f of crop b."""
+    height = zbuf.shape[1]
+    width = zbuf.shape[2]
+    fwidth = float(width)
+    fheight = float(height)
+    # pixel centres inside the bounding box, clipped to the crop (cheap rejection first)
+    x0 = wp.max(int(wp.ceil(wp.clamp(wp.min(wp.min(v0[0], v1[0]), v2[0]), -1.0, fwidth))), 0)
+    x1 = wp.min(
+        int(wp.floor(wp.clamp(wp.max(wp.max(v0[0], v1[0]), v2[0]), -1.0, fwidth))), width - 1
+    )
+    if x0 > x1:
+        return
+    y0 = wp.max(int(wp.ceil(wp.clamp(wp.min(wp.min(v0[1], v1[1]), v2[1]), -1.0, fheight))), 0)
+    y1 = wp.min(
+        int(wp.floor(wp.clamp(wp.max(wp.max(v0[1], v1[1]), v2[1]), -1.0, fheight))), height - 1
+    )
+    if y0 > y1:
+        return
+    raster_triangle(mode, b, f, v0, v1, v2, x0, x1, y0, y1, cull, zbuf, tri_id)
+
+
+@wp.func
+def is_valid(v: wp.vec3) -> bool:
+    return v[2] > 0.0
+
+
+@wp.func
+def all_valid(verts: wp.array2d(dtype=wp.vec3), b: int, fi: wp.vec3i) -> bool:
+    return is_valid(verts[b, fi[0]]) and is_valid(verts[b, fi[1]]) and is_valid(verts[b, fi[2]])
+
+
+@wp.func
+def is_near(v: wp.vec3, h: wp.vec3, near: float) -> bool:
+    """Invalid because nearer than the near plane (finite): clipped, not skipped."""
+    return (not is_valid(v)) and h[2] < near
+
+
+@wp.func
+def clip_point(hom: wp.array2d(dtype=wp.vec3), b: int, ia: int, ib: int, near: float) -> wp.vec3:
+    """Screen vertex (x_px, y_px, z_cam) where edge (ia, ib), one end on each side, meets the
+    near plane; from the endpoints in index order, so both triangles of an edge agree."""
+    lo = wp.min(ia, ib)
+    hi = wp.max(ia, ib)
+    hl = hom[b, lo]
+    hh = hom[b, hi]
+    h = hl + ((near - hl[2]) / (hh[2] - hl[2])) * (hh - hl)
+    return wp.vec3(wp.clamp(h[0] / h[2], -1.0e6, 1.0e6), wp.clamp(h[1] / h[2], -1.0e6, 1.0e6), h[2])
+
+
+@wp.func
+def raster_clipped(
+    mode: int,
+    b: int,
+    f: int,
+    fi: wp.vec3i,
+    verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
+    near: float,
+    cull: float,
+    zbuf: wp.array3d(dtype=float),
+    tri_id: wp.array3d(dtype=wp.int32),
+):
+    """Triangle f with invalid vertices: skipped unless every invalid vertex is near and one
+    is valid; then cut at z_cam = near into a triangle (one valid vertex) or a quad (two), in
+    the triangle's own cyclic order (so the cull sign still applies), rasterised as f."""
+    num_valid = int(0)
+    for j in range(3):
+        v = verts[b, fi[j]]
+        if is_valid(v):
+            num_valid += 1
+        elif not is_near(v, hom[b, fi[j]], near):
+            return
+    if num_valid == 0:
+        return
+    # the odd vertex out: the valid one of one, the near one of two
+    k = int(0)
+    for j in range(3):
+        if is_valid(verts[b, fi[j]]) == (num_valid == 1):
+            k = j
+    ia = fi[k]
+    ib = fi[(k + 1) % 3]
+    ic = fi[(k + 2) % 3]
+    m_ab = clip_point(hom, b, ia, ib, near)
+    m_ca = clip_point(hom, b, ic, ia, near)
+    if num_valid == 1:
+        raster_screen(mode, b, f, verts[b, ia], m_ab, m_ca, cull, zbuf, tri_id)
+    else:
+        vb = verts[b, ib]
+        raster_screen(mode, b, f, vb, verts[b, ic], m_ca, cull, zbuf, tri_id)
+        raster_screen(mode, b, f, vb, m_ca, m_ab, cull, zbuf, tri_id)
+
+
 @wp.kernel
 def rasterize(
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.vec3i),
     obj_idx: wp.array(dtype=wp.int32),
     cull: wp.array(dtype=float),
+    near: float,
     num_crops: int,
     num_objects: int,
     chunk: int,
@@ -147,40 +270,24 @@ def rasterize(
     """Launch (B, ceil(F / chunk)): each thread rasterises ``chunk`` triangles of one crop.
 
     cull (B,): triangles whose screen area has this sign are skipped (back faces of closed
-    meshes; 0 keeps all). CPU: one thread per crop (chunk = F), MODE_SERIAL. CUDA: one thread
-    per triangle, a MODE_DEPTH launch then a MODE_ID launch on the same buffers.
+    meshes; 0 keeps all). near: the near plane in metres (clipping; -inf: off). CPU: one
+    thread per crop (chunk = F), MODE_SERIAL. CUDA: one thread per triangle, a MODE_DEPTH
+    launch then a MODE_ID launch on the same buffers.
     """
     b, cf = wp.tid()
     row = mesh_row(b, obj_idx, num_crops, num_objects)
     if row < 0:
         return
-    height = zbuf.shape[1]
-    width = zbuf.shape[2]
-    fwidth = float(width)
-    fheight = float(height)
     cull_b = cull[b]
     f_end = wp.min(faces.shape[1], (cf + 1) * chunk)
     for f in range(cf * chunk, f_end):
         fi = faces[row, f]
-        v0 = verts[b, fi[0]]
-        v1 = verts[b, fi[1]]
-        v2 = verts[b, fi[2]]
-        if not (v0[2] > 0.0 and v1[2] > 0.0 and v2[2] > 0.0):
-            continue
-        # pixel centres inside the bounding box, clipped to the crop (cheap rejection first)
-        x0 = wp.max(int(wp.ceil(wp.clamp(wp.min(wp.min(v0[0], v1[0]), v2[0]), -1.0, fwidth))), 0)
-        x1 = wp.min(
-            int(wp.floor(wp.clamp(wp.max(wp.max(v0[0], v1[0]), v2[0]), -1.0, fwidth))), width - 1
-        )
-        if x0 > x1:
-            continue
-        y0 = wp.max(int(wp.ceil(wp.clamp(wp.min(wp.min(v0[1], v1[1]), v2[1]), -1.0, fheight))), 0)
-        y1 = wp.min(
-            int(wp.floor(wp.clamp(wp.max(wp.max(v0[1], v1[1]), v2[1]), -1.0, fheight))), height - 1
-        )
-        if y0 > y1:
-            continue
-        raster_triangle(mode, b, f, v0, v1, v2, x0, x1, y0, y1, cull_b, zbuf, tri_id)
+        if all_valid(verts, b, fi):
+            raster_screen(
+                mode, b, f, verts[b, fi[0]], verts[b, fi[1]], verts[b, fi[2]], cull_b, zbuf, tri_id
+            )
+        else:
+            raster_clipped(mode, b, f, fi, verts, hom, near, cull_b, zbuf, tri_id)
 
 
 @wp.func
@@ -258,10 +365,97 @@ def bary_adjoint(
     wp.atomic_add(g_verts, b, fi[2], wp.vec3(g2[0], g2[1], gz2))
 
 
+@wp.func
+def hom_weights(h0: wp.vec3, h1: wp.vec3, h2: wp.vec3, p: wp.vec2):
+    """``bary_weights`` from homogeneous vertices h_k = (u, v, z) (any sign of z): with
+    P = (p, 1), q_k = <P, h_{k+1} x h_{k+2}>, w_k = q_k / sum q, depth = sum_k w_k z_k (the
+    point of the triangle's plane on the pixel's ray; equal to ``bary_weights`` when z > 0)."""
+    pp = wp.vec3(p[0], p[1], 1.0)
+    q = wp.vec3(
+        wp.dot(pp, wp.cross(h1, h2)), wp.dot(pp, wp.cross(h2, h0)), wp.dot(pp, wp.cross(h0, h1))
+    )
+    sq = q[0] + q[1] + q[2]
+    if sq == 0.0:
+        sq = 1.0
+    w = q / sq
+    return w, w[0] * h0[2] + w[1] * h1[2] + w[2] * h2[2]
+
+
+@wp.func
+def hom_adjoint(
+    h0: wp.vec3,
+    h1: wp.vec3,
+    h2: wp.vec3,
+    p: wp.vec2,
+    gw: wp.vec3,
+    gd: float,
+    g_hom: wp.array2d(dtype=wp.vec3),
+    b: int,
+    fi: wp.vec3i,
+):
+    """Add to g_hom the gradient of ``hom_weights`` receiving gw / gd:
+    dq_k / dh_{k+1} = h_{k+2} x P, dq_k / dh_{k+2} = P x h_{k+1}."""
+    pp = wp.vec3(p[0], p[1], 1.0)
+    q = wp.vec3(
+        wp.dot(pp, wp.cross(h1, h2)), wp.dot(pp, wp.cross(h2, h0)), wp.dot(pp, wp.cross(h0, h1))
+    )
+    sq = q[0] + q[1] + q[2]
+    if sq == 0.0:
+        return
+    w = q / sq
+    gwz = gw + gd * wp.vec3(h0[2], h1[2], h2[2])  # depth = sum w_k z_k
+    gq = (gwz - wp.vec3(wp.dot(gwz, w))) / sq
+    g0 = gq[1] * wp.cross(pp, h2) + gq[2] * wp.cross(h1, pp) + wp.vec3(0.0, 0.0, gd * w[0])
+    g1 = gq[0] * wp.cross(h2, pp) + gq[2] * wp.cross(pp, h0) + wp.vec3(0.0, 0.0, gd * w[1])
+    g2 = gq[0] * wp.cross(pp, h1) + gq[1] * wp.cross(h0, pp) + wp.vec3(0.0, 0.0, gd * w[2])
+    wp.atomic_add(g_hom, b, fi[0], g0)
+    wp.atomic_add(g_hom, b, fi[1], g1)
+    wp.atomic_add(g_hom, b, fi[2], g2)
+
+
+@wp.func
+def pixel_weights(
+    v0: wp.vec3,
+    v1: wp.vec3,
+    v2: wp.vec3,
+    hom: wp.array2d(dtype=wp.vec3),
+    b: int,
+    fi: wp.vec3i,
+    p: wp.vec2,
+):
+    """Weights and depth at pixel p of the visible triangle fi with screen vertices v0, v1,
+    v2: ``bary_weights`` when they are valid, ``hom_weights`` when it was clipped."""
+    if is_valid(v0) and is_valid(v1) and is_valid(v2):
+        return bary_weights(v0, v1, v2, p)
+    return hom_weights(hom[b, fi[0]], hom[b, fi[1]], hom[b, fi[2]], p)
+
+
+@wp.func
+def pixel_adjoint(
+    v0: wp.vec3,
+    v1: wp.vec3,
+    v2: wp.vec3,
+    hom: wp.array2d(dtype=wp.vec3),
+    b: int,
+    fi: wp.vec3i,
+    p: wp.vec2,
+    gw: wp.vec3,
+    gd: float,
+    g_verts: wp.array2d(dtype=wp.vec3),
+    g_hom: wp.array2d(dtype=wp.vec3),
+):
+    """Adjoint of ``pixel_weights``: into g_verts, or g_hom for a clipped triangle."""
+    if is_valid(v0) and is_valid(v1) and is_valid(v2):
+        bary_adjoint(v0, v1, v2, p, gw, gd, g_verts, b, fi)
+    else:
+        hom_adjoint(hom[b, fi[0]], hom[b, fi[1]], hom[b, fi[2]], p, gw, gd, g_hom, b, fi)
+
+
 @wp.kernel
 def interpolate_fwd(
     tri_id: wp.array3d(dtype=wp.int32),
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.vec3i),
     obj_idx: wp.array(dtype=wp.int32),
     attrs: wp.array3d(dtype=float),
@@ -288,7 +482,7 @@ def interpolate_fwd(
             continue
         fi = faces[row, t]
         v0, v1, v2 = verts[b, fi[0]], verts[b, fi[1]], verts[b, fi[2]]
-        w, d = bary_weights(v0, v1, v2, wp.vec2(float(x), float(y)))
+        w, d = pixel_weights(v0, v1, v2, hom, b, fi, wp.vec2(float(x), float(y)))
         for c in range(num_c):
             out[b, y, x, c] = (
                 w[0] * attrs[row, fi[0], c]
@@ -302,6 +496,7 @@ def interpolate_fwd(
 def interpolate_bwd(
     tri_id: wp.array3d(dtype=wp.int32),
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.vec3i),
     obj_idx: wp.array(dtype=wp.int32),
     attrs: wp.array3d(dtype=float),
@@ -311,8 +506,10 @@ def interpolate_bwd(
     num_objects: int,
     chunk: int,
     g_verts: wp.array2d(dtype=wp.vec3),
+    g_hom: wp.array2d(dtype=wp.vec3),
 ):
-    """Adjoint of interpolate_fwd w.r.t. verts (attrs get no gradient); g_verts starts at 0."""
+    """Adjoint of interpolate_fwd w.r.t. verts and hom (attrs get no gradient); g_verts and
+    g_hom start at 0."""
     b, y, cx = wp.tid()
     num_c = attrs.shape[2]
     row = mesh_row(b, obj_idx, num_crops, num_objects)
@@ -333,17 +530,9 @@ def interpolate_bwd(
             gw1 += g * attrs[row, fi[1], c]
             gw2 += g * attrs[row, fi[2], c]
         v0, v1, v2 = verts[b, fi[0]], verts[b, fi[1]], verts[b, fi[2]]
-        bary_adjoint(
-            v0,
-            v1,
-            v2,
-            wp.vec2(float(x), float(y)),
-            wp.vec3(gw0, gw1, gw2),
-            g_depth[b, y, x],
-            g_verts,
-            b,
-            fi,
-        )
+        p = wp.vec2(float(x), float(y))
+        gw = wp.vec3(gw0, gw1, gw2)
+        pixel_adjoint(v0, v1, v2, hom, b, fi, p, gw, g_depth[b, y, x], g_verts, g_hom)
 
 
 @wp.func
@@ -414,6 +603,7 @@ def shade_pixel(
 def shade_fwd(
     tri_id: wp.array3d(dtype=wp.int32),
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.vec3i),
     obj_idx: wp.array(dtype=wp.int32),
     colors: wp.array2d(dtype=wp.vec3),
@@ -460,7 +650,7 @@ def shade_fwd(
             continue
         fi = faces[row, t]
         v0, v1, v2 = verts[b, fi[0]], verts[b, fi[1]], verts[b, fi[2]]
-        w, d = bary_weights(v0, v1, v2, wp.vec2(float(x), float(y)))
+        w, d = pixel_weights(v0, v1, v2, hom, b, fi, wp.vec2(float(x), float(y)))
         albedo, d_du, d_dv, n = shade_pixel(
             w, fi, row, colors, normals, uvs, textures, tex_hw, has_tex
         )
@@ -475,6 +665,7 @@ def shade_fwd(
 def shade_bwd(
     tri_id: wp.array3d(dtype=wp.int32),
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.vec3i),
     obj_idx: wp.array(dtype=wp.int32),
     colors: wp.array2d(dtype=wp.vec3),
@@ -491,9 +682,10 @@ def shade_bwd(
     num_objects: int,
     chunk: int,
     g_verts: wp.array2d(dtype=wp.vec3),
+    g_hom: wp.array2d(dtype=wp.vec3),
     g_light: wp.array3d(dtype=wp.vec3),
 ):
-    """Adjoint of shade_fwd w.r.t. verts (g_verts starts at 0) and the object-frame light
+    """Adjoint of shade_fwd w.r.t. verts, hom (g_verts, g_hom start at 0) and the object-frame light
     (g_light (B, H, ceil(W / chunk)): one partial sum per thread, summed by the caller)."""
     b, y, cx = wp.tid()
     row = mesh_row(b, obj_idx, num_crops, num_objects)
@@ -509,7 +701,7 @@ def shade_bwd(
         fi = faces[row, t]
         v0, v1, v2 = verts[b, fi[0]], verts[b, fi[1]], verts[b, fi[2]]
         p = wp.vec2(float(x), float(y))
-        w, d = bary_weights(v0, v1, v2, p)
+        w, d = pixel_weights(v0, v1, v2, hom, b, fi, p)
         albedo, d_du, d_dv, n = shade_pixel(
             w, fi, row, colors, normals, uvs, textures, tex_hw, has_tex
         )
@@ -542,13 +734,60 @@ def shade_bwd(
                 wp.dot(g_albedo, colors[row, fi[1]]),
                 wp.dot(g_albedo, colors[row, fi[2]]),
             )
-        bary_adjoint(v0, v1, v2, p, g_w, g_depth[b, y, x], g_verts, b, fi)
+        pixel_adjoint(v0, v1, v2, hom, b, fi, p, g_w, g_depth[b, y, x], g_verts, g_hom)
     g_light[b, y, cx] = g_l
+
+
+@wp.func
+def clipped_exit(
+    hom: wp.array2d(dtype=wp.vec3), b: int, fi: wp.vec3i, near: float, pf: wp.vec2, po: wp.vec2
+):
+    """Where the segment pf -> po leaves the visible part of clipped triangle fi: the pixels
+    P = (p, 1) with L_k(P) >= 0 for its edges k = 0..2, L_k = s <P, h_{k+1} x h_{k+2}>
+    (s = sign det(h0, h1, h2): the barycentrics of the point on the pixel's ray), and for the
+    clip edge L_3 = |det| - near (L_0 + L_1 + L_2) (depth |det| / sum_k L_k >= near). Each L is
+    affine in P, so it crosses 0 at t = L(pf) / (L(pf) - L(po)). Returns (t, k) of the first
+    crossing with pf inside and po outside (k = 3: the clip edge; -1: none)."""
+    h0 = hom[b, fi[0]]
+    h1 = hom[b, fi[1]]
+    h2 = hom[b, fi[2]]
+    c0 = wp.cross(h1, h2)
+    c1 = wp.cross(h2, h0)
+    c2 = wp.cross(h0, h1)
+    det = wp.dot(h0, c0)
+    best_t = float(2.0)
+    best_k = int(-1)
+    if det == 0.0:
+        return best_t, best_k
+    sg = wp.sign(det)
+    pf3 = wp.vec3(pf[0], pf[1], 1.0)
+    po3 = wp.vec3(po[0], po[1], 1.0)
+    lf = sg * wp.vec4(wp.dot(pf3, c0), wp.dot(pf3, c1), wp.dot(pf3, c2), 0.0)
+    lo = sg * wp.vec4(wp.dot(po3, c0), wp.dot(po3, c1), wp.dot(po3, c2), 0.0)
+    lf[3] = sg * det - near * (lf[0] + lf[1] + lf[2])
+    lo[3] = sg * det - near * (lo[0] + lo[1] + lo[2])
+    for k in range(4):
+        if lo[k] < 0.0 and lf[k] >= 0.0:
+            tk = lf[k] / (lf[k] - lo[k])
+            if tk < best_t:
+                best_t = tk
+                best_k = k
+    return best_t, best_k
+
+
+@wp.func
+def hom_fold(ha: wp.vec3, hb: wp.vec3, hc: wp.vec3, hd: wp.vec3) -> bool:
+    """Whether c and d lie on the same side of the plane through the camera centre and edge
+    (a, b) (the triangles fold over in the image): ``edge_fn`` sides for any sign of z."""
+    n = wp.cross(ha, hb)
+    return wp.dot(hc, n) * wp.dot(hd, n) > 0.0
 
 
 @wp.func
 def find_silhouette(
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
+    near: float,
     faces: wp.array2d(dtype=wp.vec3i),
     neighbors: wp.array2d(dtype=wp.vec3i),
     opposite: wp.array2d(dtype=wp.vec3i),
@@ -563,27 +802,32 @@ def find_silhouette(
     neighbouring triangles until the segment leaves the surface over a silhouette edge.
 
     Returns (hit, t, ia, ib): hit = 1 if a silhouette edge (vertices ia, ib) crosses the
-    segment at pf + t (po - pf), 0 <= t <= 1.
+    segment at pf + t (po - pf), 0 <= t <= 1. Leaving a clipped triangle over its clip edge
+    ends the walk without a hit.
     """
     cur = tf
     for _step in range(MAX_WALK):
         fi = faces[row, cur]
         best_t = float(2.0)
         best_k = int(-1)
-        for k in range(3):
-            ia = fi[(k + 1) % 3]
-            ib = fi[(k + 2) % 3]
-            a = xy(verts[b, ia])
-            bb = xy(verts[b, ib])
-            sc = edge_fn(a, bb, xy(verts[b, fi[k]]))
-            so = edge_fn(a, bb, po)
-            sf = edge_fn(a, bb, pf)
-            if so * sc < 0.0 and sf * sc >= 0.0:
-                tk = sf / (sf - so)
-                if tk < best_t:
-                    best_t = tk
-                    best_k = k
-        if best_k < 0 or best_t > 1.0:
+        clipped = not all_valid(verts, b, fi)
+        if clipped:
+            best_t, best_k = clipped_exit(hom, b, fi, near, pf, po)
+        else:
+            for k in range(3):
+                ia = fi[(k + 1) % 3]
+                ib = fi[(k + 2) % 3]
+                a = xy(verts[b, ia])
+                bb = xy(verts[b, ib])
+                sc = edge_fn(a, bb, xy(verts[b, fi[k]]))
+                so = edge_fn(a, bb, po)
+                sf = edge_fn(a, bb, pf)
+                if so * sc < 0.0 and sf * sc >= 0.0:
+                    tk = sf / (sf - so)
+                    if tk < best_t:
+                        best_t = tk
+                        best_k = k
+        if best_k < 0 or best_k == 3 or best_t > 1.0:
             return 0, 0.0, -1, -1
         ia = fi[(best_k + 1) % 3]
         ib = fi[(best_k + 2) % 3]
@@ -592,15 +836,18 @@ def find_silhouette(
             return 0, 0.0, -1, -1
         silhouette = n < 0
         if not silhouette:
-            vd = verts[b, opposite[row, cur][best_k]]
-            if vd[2] <= 0.0:
-                silhouette = True
-            else:
+            od = opposite[row, cur][best_k]
+            vd = verts[b, od]
+            if is_valid(vd) and not clipped:
                 a = xy(verts[b, ia])
                 bb = xy(verts[b, ib])
                 sc = edge_fn(a, bb, xy(verts[b, fi[best_k]]))
                 if edge_fn(a, bb, xy(vd)) * sc > 0.0:
                     silhouette = True
+            elif is_valid(vd) or is_near(vd, hom[b, od], near):
+                silhouette = hom_fold(hom[b, ia], hom[b, ib], hom[b, fi[best_k]], hom[b, od])
+            else:
+                silhouette = True
         if silhouette:
             return 1, best_t, ia, ib
         cur = n
@@ -612,6 +859,8 @@ def analyse_pair(
     tri_id: wp.array3d(dtype=wp.int32),
     zbuf: wp.array3d(dtype=float),
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
+    near: float,
     faces: wp.array2d(dtype=wp.vec3i),
     neighbors: wp.array2d(dtype=wp.vec3i),
     opposite: wp.array2d(dtype=wp.vec3i),
@@ -642,9 +891,13 @@ def analyse_pair(
     ia = int(-1)
     ib = int(-1)
     if front_p:
-        hit, t, ia, ib = find_silhouette(verts, faces, neighbors, opposite, b, row, tp, tq, pp, pq)
+        hit, t, ia, ib = find_silhouette(
+            verts, hom, near, faces, neighbors, opposite, b, row, tp, tq, pp, pq
+        )
         return hit, 1, t, ia, ib
-    hit, t, ia, ib = find_silhouette(verts, faces, neighbors, opposite, b, row, tq, tp, pq, pp)
+    hit, t, ia, ib = find_silhouette(
+        verts, hom, near, faces, neighbors, opposite, b, row, tq, tp, pq, pp
+    )
     return hit, 0, t, ia, ib
 
 
@@ -661,6 +914,8 @@ def silhouette_pairs(
     tri_id: wp.array3d(dtype=wp.int32),
     zbuf: wp.array3d(dtype=float),
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
+    near: float,
     faces: wp.array2d(dtype=wp.vec3i),
     neighbors: wp.array2d(dtype=wp.vec3i),
     opposite: wp.array2d(dtype=wp.vec3i),
@@ -695,7 +950,7 @@ def silhouette_pairs(
             if tp >= 0 and tq >= 0 and shares_vertex(faces[row, tp], faces[row, tq]):
                 continue
             hit, front_p, t, ia, ib = analyse_pair(
-                tri_id, zbuf, verts, faces, neighbors, opposite, row, b, y, x, oy, ox
+                tri_id, zbuf, verts, hom, near, faces, neighbors, opposite, row, b, y, x, oy, ox
             )
             if hit == 1:
                 pair_t[b, y, x, d] = t
@@ -816,6 +1071,24 @@ def crossing_grad(a: wp.vec2, bb: wp.vec2, pf: wp.vec2, po: wp.vec2, gt: float):
     return ga, gb
 
 
+@wp.func
+def crossing_grad_hom(ha: wp.vec3, hb: wp.vec3, pf: wp.vec2, po: wp.vec2, gt: float):
+    """``crossing_grad`` w.r.t. homogeneous endpoints: s(P) = <(P, 1), ha x hb> is cross(b - a,
+    P - a) times z_a z_b, which leaves t unchanged; ds / dha = hb x P, ds / dhb = P x ha."""
+    pf3 = wp.vec3(pf[0], pf[1], 1.0)
+    po3 = wp.vec3(po[0], po[1], 1.0)
+    line = wp.cross(ha, hb)
+    sf = wp.dot(pf3, line)
+    so = wp.dot(po3, line)
+    den = sf - so
+    inv = 1.0 / (den * den)
+    gsf = -so * inv * gt
+    gso = sf * inv * gt
+    ga = gsf * wp.cross(hb, pf3) + gso * wp.cross(hb, po3)
+    gb = gsf * wp.cross(pf3, ha) + gso * wp.cross(po3, ha)
+    return ga, gb
+
+
 @wp.kernel
 def antialias_bwd(
     color: wp.array3d(dtype=wp.vec3),
@@ -823,16 +1096,19 @@ def antialias_bwd(
     pair_t: wp.array4d(dtype=float),
     pair_edge: wp.array4d(dtype=wp.vec3i),
     verts: wp.array2d(dtype=wp.vec3),
+    hom: wp.array2d(dtype=wp.vec3),
     g_out_color: wp.array3d(dtype=wp.vec3),
     g_out_cov: wp.array3d(dtype=float),
     chunk: int,
     g_verts: wp.array2d(dtype=wp.vec3),
+    g_hom: wp.array2d(dtype=wp.vec3),
     g_color: wp.array3d(dtype=wp.vec3),
     g_cov: wp.array3d(dtype=float),
 ):
     """Adjoint of antialias_fwd. g_color / g_cov in gather form (this pixel as receiver, and
     as donor to each neighbour that receives from it); each pair's crossing gradient goes to
-    g_verts (starts at 0) once, from its receiver."""
+    g_verts (g_hom for an edge with an end nearer than the near plane; both start at 0) once,
+    from its receiver."""
     b, y, cx = wp.tid()
     height = color.shape[1]
     width = color.shape[2]
@@ -898,6 +1174,13 @@ def antialias_bwd(
                 other_x = px
             pf = wp.vec2(float(front_x), float(front_y))
             po = wp.vec2(float(other_x), float(other_y))
-            ga, gb = crossing_grad(xy(verts[b, edge[0]]), xy(verts[b, edge[1]]), pf, po, g_t)
-            wp.atomic_add(g_verts, b, edge[0], wp.vec3(ga[0], ga[1], 0.0))
-            wp.atomic_add(g_verts, b, edge[1], wp.vec3(gb[0], gb[1], 0.0))
+            va = verts[b, edge[0]]
+            vb = verts[b, edge[1]]
+            if is_valid(va) and is_valid(vb):
+                ga, gb = crossing_grad(xy(va), xy(vb), pf, po, g_t)
+                wp.atomic_add(g_verts, b, edge[0], wp.vec3(ga[0], ga[1], 0.0))
+                wp.atomic_add(g_verts, b, edge[1], wp.vec3(gb[0], gb[1], 0.0))
+            else:
+                ha, hb = crossing_grad_hom(hom[b, edge[0]], hom[b, edge[1]], pf, po, g_t)
+                wp.atomic_add(g_hom, b, edge[0], ha)
+                wp.atomic_add(g_hom, b, edge[1], hb)

@@ -6,7 +6,8 @@ Pipeline (nvdiffrast style, each step its own module):
   -> antialias.antialias (Warp + hand-written adjoint) for silhouette gradients.
 
 Back faces of closed meshes (``MeshBatch.closed``) are not rasterised: they are never visible
-from outside, and skipping them halves the raster work.
+from outside, and skipping them halves the raster work. Crops where the object crosses the near
+plane are clipped there (``raster.py``) and keep their back faces, which the cut lets one see.
 
 Shading: rgb = albedo * (ambient + diffuse * max(0, <n, l>)), with n the interpolated vertex
 normal and l = ``light_dir_cam`` the unit direction from the surface towards the light, camera
@@ -25,7 +26,12 @@ import jax.numpy as jnp
 from renderers import antialias as aa_mod
 from renderers import shade as shade_mod
 from renderers.mesh import MeshBatch
-from renderers.raster import backface_cull_sign, project_vertices, rasterize
+from renderers.raster import (
+    backface_cull_sign,
+    homogeneous_vertices,
+    project_vertices,
+    rasterize,
+)
 
 
 @flax.struct.dataclass
@@ -80,7 +86,9 @@ def render(
       antialias: blend across silhouettes (soft mask and silhouette gradients); False gives
         the hard raster (mask = tri_id >= 0 as float).
       stop_gradient: no gradient through the render (as in DeepIM).
-      near_m: near plane in metres; triangles with a vertex nearer than this are skipped.
+      near_m: near plane in metres (> 0, static); triangles crossing it are clipped there
+        (the part nearer than near_m is not drawn; see ``raster.py``), and the cut gets no
+        silhouette antialiasing or gradient (``antialias.py``).
       backend: "warp" (fast kernels with hand-written adjoints) or "jax" (reference
         interpolation / antialiasing in jax.numpy; same results, much slower on CPU).
     Returns:
@@ -102,6 +110,8 @@ def render(
         raise TypeError(f"render: meshes must be a MeshBatch, got {type(meshes).__name__}")
     if int(height) <= 1 or int(width) <= 1:
         raise ValueError(f"render: height and width must be > 1, got {height} x {width}")
+    if not float(near_m) > 0.0:
+        raise ValueError(f"render: near_m must be > 0, got {near_m}")
     if backend not in ("warp", "jax"):
         raise ValueError(f"render: backend must be 'warp' or 'jax', got {backend!r}")
     height, width = int(height), int(width)
@@ -122,9 +132,14 @@ def render(
     antialias_fn = aa_mod.antialias if backend == "warp" else aa_mod.antialias_reference
 
     faces = jnp.where(meshes.face_mask[..., None], meshes.faces, 0)
-    verts_scr = project_vertices(meshes.vertices[obj_idx], R, t, K, near_m)
-    cull = backface_cull_sign(meshes.closed[obj_idx], K)
-    tri_id, zbuf = rasterize(verts_scr, faces, obj_idx, meshes.num_objects, height, width, cull)
+    near_m = float(near_m)
+    vertices = meshes.vertices[obj_idx]
+    verts_scr = project_vertices(vertices, R, t, K, near_m)
+    verts_hom = homogeneous_vertices(vertices, R, t, K, near_m)
+    cull = backface_cull_sign(meshes.closed[obj_idx], K, verts_hom, near_m)
+    tri_id, zbuf = rasterize(
+        verts_scr, faces, obj_idx, meshes.num_objects, height, width, cull, verts_hom, near_m
+    )
 
     light = jnp.broadcast_to(light, (num_b, 3))
     light = light * jax.lax.rsqrt(jnp.maximum(jnp.sum(light * light, -1, keepdims=True), 1e-24))
@@ -132,9 +147,13 @@ def render(
     ambient = jnp.broadcast_to(jnp.asarray(ambient, jnp.float32), (num_b,))
     diffuse = jnp.broadcast_to(jnp.asarray(diffuse, jnp.float32), (num_b,))
     bg = jnp.broadcast_to(bg, (1, 1, 1, 3)) if bg.ndim < 4 else bg
-    rgb, depth = shade(tri_id, verts_scr, faces, obj_idx, meshes, light_obj, ambient, diffuse, bg)
+    rgb, depth = shade(
+        tri_id, verts_scr, faces, obj_idx, meshes, light_obj, ambient, diffuse, bg, verts_hom
+    )
     mask = (tri_id >= 0).astype(jnp.float32)
     if antialias:
         nbr, opp = meshes.face_neighbors, meshes.face_opposite
-        rgb, mask = antialias_fn(rgb, mask, tri_id, zbuf, verts_scr, faces, nbr, opp, obj_idx)
+        rgb, mask = antialias_fn(
+            rgb, mask, tri_id, zbuf, verts_scr, faces, nbr, opp, obj_idx, verts_hom, near_m
+        )
     return RenderOutput(rgb=rgb, depth=depth, mask=mask, tri_id=tri_id)

@@ -9,9 +9,10 @@ where l_obj = R^T l_cam is the unit direction towards the light in the object fr
 lookup is bilinear and wraps, at texel (u (Wt - 1), (1 - v) (Ht - 1)) (trimesh's convention).
 Empty pixels get the background colour. Also returns the depth (0 where empty).
 
-Gradients flow to the screen vertices (through the weights, the uv and the depth) and to l_obj
-(hence to the rotation); vertex colours, normals, uv, textures and the background are
-constants.
+Gradients flow to the screen vertices (through the weights, the uv and the depth; for
+triangles clipped at the near plane, to the homogeneous vertices instead, see
+``interpolate.py``) and to l_obj (hence to the rotation); vertex colours, normals, uv, textures
+and the background are constants.
 
 ``shade`` fuses all of it into one Warp kernel with a hand-written adjoint (``jax.custom_vjp``),
 which avoids XLA's slow strided channel slices and gathers on CPU; ``shade_reference`` builds
@@ -63,13 +64,14 @@ def shade_reference(
     ambient: jax.Array,
     diffuse: jax.Array,
     background: jax.Array,
+    verts_hom: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Pure-JAX ``shade``; same arguments and results."""
     attrs = [meshes.vertex_colors, meshes.vertex_normals]
     if meshes.textured:
         attrs.append(meshes.uv)
     attr_img, depth = interpolate_reference(
-        tri_id, verts_scr, faces, obj_idx, jnp.concatenate(attrs, -1)
+        tri_id, verts_scr, faces, obj_idx, jnp.concatenate(attrs, -1), verts_hom
     )
     albedo = attr_img[..., 0:3]
     if meshes.textured:
@@ -95,20 +97,20 @@ def _mesh_args(meshes: MeshBatch):
 
 
 @jax.custom_vjp
-def _shade_warp(verts_scr, light_obj, tri_id, faces, obj_idx, mesh_args, shading, background):
-    args = (tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, background)
+def _shade_warp(verts_scr, verts_hom, light_obj, tri_id, faces, obj_idx, mesh_args, shading, bg):
+    args = (tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, bg, verts_hom)
     return interop.shade_fwd_ffi(*args)
 
 
-def _shade_fwd(verts_scr, light_obj, tri_id, faces, obj_idx, mesh_args, shading, background):
-    args = (tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, background)
+def _shade_fwd(verts_scr, verts_hom, light_obj, tri_id, faces, obj_idx, mesh_args, shading, bg):
+    args = (tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, bg, verts_hom)
     return interop.shade_fwd_ffi(*args), args
 
 
 def _shade_bwd(res, g):
-    tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, _ = res
+    tri_id, verts_scr, faces, obj_idx, mesh_args, light_obj, shading, _, verts_hom = res
     g_rgb, g_depth = g
-    g_verts, g_light = interop.shade_bwd_ffi(
+    g_verts, g_hom, g_light = interop.shade_bwd_ffi(
         tri_id,
         verts_scr,
         faces,
@@ -118,9 +120,10 @@ def _shade_bwd(res, g):
         shading,
         g_rgb.astype(jnp.float32),
         g_depth.astype(jnp.float32),
+        verts_hom,
     )
     no_grad = jax.tree.map(lambda _: None, mesh_args)
-    return g_verts, g_light, None, None, None, no_grad, None, None
+    return g_verts, g_hom, g_light, None, None, None, no_grad, None, None
 
 
 _shade_warp.defvjp(_shade_fwd, _shade_bwd)
@@ -136,6 +139,7 @@ def shade(
     ambient: jax.Array,
     diffuse: jax.Array,
     background: jax.Array,
+    verts_hom: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Shade every covered pixel (see module docstring).
 
@@ -148,6 +152,8 @@ def shade(
       ambient, diffuse: (B,) float32 shading weights (no gradient).
       background: (Bb, Hb, Wb, 3) float32 with Bb in {1, B}, Hb in {1, H}, Wb in {1, W}
         (broadcast), no gradient.
+      verts_hom: (B, V, 3) float32 from ``raster.homogeneous_vertices``, differentiable;
+        needed when ``rasterize`` clipped (None: no triangle was clipped).
     Returns:
       rgb (B, H, W, 3) float32, background where empty; depth (B, H, W) float32 metres, 0
       where empty.
@@ -155,8 +161,11 @@ def shade(
     shading = jax.lax.stop_gradient(jnp.stack([ambient, diffuse], -1).astype(jnp.float32))
     mesh_args = jax.lax.stop_gradient(_mesh_args(meshes))
     background = jax.lax.stop_gradient(background.astype(jnp.float32))
+    if verts_hom is None:
+        verts_hom = jax.lax.stop_gradient(verts_scr)
     return _shade_warp(
         verts_scr,
+        verts_hom,
         light_obj.astype(jnp.float32),
         tri_id,
         faces,

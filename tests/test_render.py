@@ -1,6 +1,8 @@
-"""renderers.render: raster vs trimesh ray casting, Warp kernels vs the jax.numpy references
-(values and gradients), gradients vs central finite differences, pose fitting, jit / vmap,
-robustness (near plane, off-crop, degenerate triangles, NaN poses), input checks.
+"""renderers.render: raster vs trimesh ray casting (also clipped at the near plane), Warp
+kernels vs the jax.numpy references (values and gradients), gradients vs central finite
+differences (also inside triangles clipped at the near plane, and none at the clip edge),
+clipping inert beyond the near plane, pose fitting, jit / vmap, robustness (near plane,
+off-crop, degenerate triangles, NaN poses), input checks.
 
 The first test in a fresh environment compiles the Warp module (~10 s, cached in ~/.cache/warp).
 """
@@ -15,8 +17,10 @@ import pytest
 import trimesh
 
 from renderers import Mesh, mesh_from_trimesh, render, stack_meshes
+from renderers.antialias import antialias
 from renderers.interpolate import interpolate, interpolate_reference
-from renderers.raster import project_vertices, rasterize
+from renderers.raster import backface_cull_sign, project_vertices, rasterize
+from renderers.shade import shade
 
 
 def _smooth_colors(tm: trimesh.Trimesh, freq: float = 60.0) -> trimesh.Trimesh:
@@ -30,6 +34,48 @@ def _smooth_colors(tm: trimesh.Trimesh, freq: float = 60.0) -> trimesh.Trimesh:
 def _ellipsoid(subdiv: int = 3) -> trimesh.Trimesh:
     tm = trimesh.creation.icosphere(subdiv, radius=1.0)
     tm.vertices *= np.array([0.05, 0.03, 0.04])
+    return _smooth_colors(tm)
+
+
+def _torus_knot(n_seg: int = 64, n_ring: int = 6) -> trimesh.Trimesh:
+    """Closed, outward-oriented tube of radius 12 mm around a (2, 3) torus knot 0.15 m across."""
+    s = np.linspace(0.0, 2.0 * np.pi, n_seg, endpoint=False)
+    ring = np.stack([np.cos(2 * s), np.sin(2 * s), np.zeros_like(s)], -1)
+    curve = 0.05 * (1.0 + 0.4 * np.cos(3 * s))[:, None] * ring
+    curve[:, 2] = 0.02 * np.sin(3 * s)
+    tangent = np.roll(curve, -1, 0) - np.roll(curve, 1, 0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normal = curve - 0.05 * ring
+    normal -= np.sum(normal * tangent, 1, keepdims=True) * tangent
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    a = np.linspace(0.0, 2.0 * np.pi, n_ring, endpoint=False)[None, :, None]
+    offset = np.cos(a) * normal[:, None] + np.sin(a) * np.cross(tangent, normal)[:, None]
+    i, j = np.meshgrid(np.arange(n_seg), np.arange(n_ring), indexing="ij")
+    i1, j1 = (i + 1) % n_seg, (j + 1) % n_ring
+    quad = [(k * n_ring + m).ravel() for k, m in ((i, j), (i1, j), (i1, j1), (i, j1))]
+    faces = np.concatenate([np.stack(quad[:3], 1), np.stack([quad[0], quad[2], quad[3]], 1)])
+    tm = trimesh.Trimesh((curve[:, None] + 0.012 * offset).reshape(-1, 3), faces, process=False)
+    if tm.volume < 0:
+        tm.invert()
+    return _smooth_colors(tm)
+
+
+def _extruded_letter(cell: float = 0.02, height: float = 0.015) -> trimesh.Trimesh:
+    """A closed letter E, 8 x 10 cm of 2 cm cells, 15 mm thick (few, large triangles)."""
+    rows = ["####", "#...", "###.", "#...", "####"]
+    cols = len(rows[0]) + 1
+    faces = []
+    for r, line in enumerate(rows):
+        for c in (c for c, ch in enumerate(line) if ch == "#"):
+            v = r * cols + c  # cell corners v, v + 1, v + cols + 1, v + cols
+            faces += [[v, v + 1, v + cols + 1], [v, v + cols + 1, v + cols]]
+    gy, gx = np.mgrid[0 : len(rows) + 1, 0:cols]
+    grid = np.stack([gx.ravel(), -gy.ravel()], 1) * cell
+    used, faces = np.unique(np.array(faces), return_inverse=True)
+    tm = trimesh.creation.extrude_triangulation(
+        grid[used] - grid[used].mean(0), faces.reshape(-1, 3), height
+    )
+    tm.vertices[:, 2] -= height / 2
     return _smooth_colors(tm)
 
 
@@ -72,8 +118,9 @@ class _AllTree:
         return np.nonzero(ok)[0]
 
 
-def _ray_cast(tm, R, t, K, height, width):
-    """Nearest hit per pixel centre with trimesh's ray-triangle test: (hit (H, W), z (H, W))."""
+def _ray_cast(tm, R, t, K, height, width, near_m=0.0):
+    """Nearest hit per pixel centre with trimesh's ray-triangle test, ignoring hits with
+    z_cam < near_m (a ray caster clipped at the near plane): (hit (H, W), z (H, W))."""
     tri = (tm.vertices @ R.T + t)[tm.faces]
     ys, xs = np.mgrid[0:height, 0:width]
     pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], 1).astype(np.float64)
@@ -83,8 +130,9 @@ def _ray_cast(tm, R, t, K, height, width):
     _, ray, loc = trimesh.ray.ray_triangle.ray_triangle_id(
         tri, origins, dirs, tree=_AllTree(tri), multiple_hits=True
     )
+    keep = loc[:, 2] >= near_m
     z = np.full(len(dirs), np.inf)
-    np.minimum.at(z, ray, loc[:, 2])
+    np.minimum.at(z, ray[keep], loc[keep, 2])
     z = z.reshape(height, width)
     return np.isfinite(z), np.where(np.isfinite(z), z, 0.0)
 
@@ -136,6 +184,81 @@ def test_depth_and_mask_match_ray_casting():
         assert abs(float(out.mask[b].sum()) - hit.sum()) < 0.03 * hit.sum() + 3
 
 
+def test_near_plane_clipping_matches_ray_casting():
+    """Objects crossing the near plane are clipped there, as a ray caster that ignores hits
+    nearer than near_m sees them. Skipping those triangles instead (before clipping) gave
+    mask IoU 0.69 (torus knot), 0.42 (letter) and 0.00 (plate) here; clipping gives 1.00."""
+    plate = _smooth_colors(trimesh.creation.box((0.12, 0.09, 0.002)))
+    tms = [_torus_knot(), _extruded_letter(), plate]
+    R = np.stack([_rotvec_np(w) for w in ([1.0, 0.3, 0.0], [0.9, -0.4, 0.2], [1.1, 0.0, 0.3])])
+    t = np.array([[0.0, 0.01, 0.08], [0.005, 0.0, 0.075], [0.0, 0.0, 0.07]])
+    K = np.tile(_intrinsics(40.0, 31.5, 23.5), (3, 1, 1))
+    kw = dict(height=48, width=64, near_m=0.05)
+    out = _jit_render(**kw)(
+        _batch(*tms),
+        jnp.arange(3, dtype=jnp.int32),
+        jnp.asarray(R, jnp.float32),
+        jnp.asarray(t, jnp.float32),
+        jnp.asarray(K),
+    )
+    for b, tm in enumerate(tms):
+        z_cam = tm.vertices @ R[b, 2] + t[b, 2]
+        assert z_cam.min() < kw["near_m"] < z_cam.max()
+        hit, z = _ray_cast(tm, R[b], t[b], K[b], kw["height"], kw["width"], kw["near_m"])
+        mask = np.asarray(out.tri_id[b]) >= 0
+        iou = (mask & hit).sum() / (mask | hit).sum()
+        assert iou >= 0.99, (b, iou)
+        both = mask & hit
+        err = np.abs(np.asarray(out.depth[b])[both] - z[both])
+        assert np.median(err) < 1e-6 and err.max() < 1e-5, (b, err.max())
+        assert np.asarray(out.depth[b])[mask].min() >= kw["near_m"] * (1 - 1e-6)
+        assert np.all(np.isfinite(np.asarray(out.rgb[b])))
+
+
+def test_objects_beyond_near_plane_render_as_without_clipping():
+    """With every vertex beyond the near plane, render equals its stages run without the
+    homogeneous vertices (no clipping, as before it existed), values and pose gradients, bit
+    for bit (culling included: the meshes are closed)."""
+    meshes = _batch(_ellipsoid(2), _torus_knot(), _extruded_letter())
+    obj = jnp.array([0, 1, 2, 1], jnp.int32)
+    R, t = _pose_batch(4, seed=2, z=0.5)
+    K = jnp.tile(jnp.asarray(_intrinsics(150.0, 20.0, 18.0))[None], (4, 1, 1))
+    hw = dict(height=36, width=40)
+    assert bool(jnp.all(meshes.closed))
+
+    def unclipped(R, t):
+        verts = project_vertices(meshes.vertices[obj], R, t, K)
+        cull = backface_cull_sign(meshes.closed[obj], K)
+        tri, zbuf = rasterize(verts, meshes.faces, obj, 3, hw["height"], hw["width"], cull)
+        args = (verts, meshes.faces, obj)
+        light_obj = -R[:, 2, :]  # R^T of the default head light (0, 0, -1)
+        amb, dif = jnp.full((4,), 0.4), jnp.full((4,), 0.6)
+        rgb, depth = shade(tri, *args, meshes, light_obj, amb, dif, jnp.zeros((1, 1, 1, 3)))
+        nbr, opp = meshes.face_neighbors, meshes.face_opposite
+        cov = (tri >= 0).astype(jnp.float32)
+        rgb, mask = antialias(rgb, cov, tri, zbuf, verts, meshes.faces, nbr, opp, obj)
+        return rgb, depth, mask, tri
+
+    def clipped(R, t):
+        out = render(meshes, obj, R, t, K, **hw)
+        return out.rgb, out.depth, out.mask, out.tri_id
+
+    for a, b in zip(jax.jit(clipped)(R, t), jax.jit(unclipped)(R, t), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert 0.05 < float(jnp.mean(clipped(R, t)[3] >= 0)) < 0.8
+
+    def loss(fn, R, t):
+        rgb, depth, mask, _ = fn(R, t)
+        return (
+            jnp.sum(rgb * jnp.arange(3.0)[None, None, None]) + jnp.sum(mask) + 10 * jnp.sum(depth)
+        )
+
+    g_c = jax.jit(jax.grad(functools.partial(loss, clipped), argnums=(0, 1)))(R, t)
+    g_u = jax.jit(jax.grad(functools.partial(loss, unclipped), argnums=(0, 1)))(R, t)
+    for a, b in zip(g_c, g_u, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def _pose_batch(num, seed=0, z=0.35):
     rng = np.random.default_rng(seed)
     R = np.stack([_rotvec_np(rng.normal(size=3)) for _ in range(num)])
@@ -164,20 +287,36 @@ def _textured_box():
 
 
 def test_warp_matches_jax_reference_values_and_gradients():
+    """Crops 0-2 lie beyond the near plane; crops 3-5 cross it (wide-angle K), with clip
+    edges, clipped triangles and silhouette edges that cross the plane."""
     meshes = stack_meshes(
         [mesh_from_trimesh(_ellipsoid(2)), _textured_box(), mesh_from_trimesh(_ellipsoid(1))],
         num_points=16,
     )
-    obj = jnp.array([0, 1, 2], jnp.int32)
+    obj = jnp.array([0, 1, 2, 0, 1, 2], jnp.int32)
     R, t = _pose_batch(3)
-    K = jnp.tile(jnp.asarray(_intrinsics(110.0, 20.0, 17.0))[None], (3, 1, 1))
+    rng = np.random.default_rng(4)
+    R = jnp.concatenate([R, jnp.asarray([_rotvec_np(rng.normal(size=3)) for _ in range(3)])])
+    t = jnp.concatenate(
+        [t, jnp.array([[0.004, -0.003, 0.042], [0, 0.005, 0.032], [-0.005, 0, 0.038]])]
+    )
+    K = jnp.asarray(
+        np.stack([_intrinsics(110.0, 20.0, 17.0)] * 3 + [_intrinsics(15.0, 20.0, 17.0)] * 3)
+    )
     kw = dict(height=36, width=40, background=jnp.array([0.2, 0.3, 0.4]))
     out_w = render(meshes, obj, R, t, K, **kw)
     out_j = render(meshes, obj, R, t, K, backend="jax", **kw)
     np.testing.assert_array_equal(out_w.tri_id, out_j.tri_id)
     for name in ("rgb", "depth", "mask"):
         np.testing.assert_allclose(getattr(out_w, name), getattr(out_j, name), atol=2e-5)
-    assert 0.0 < float(out_w.mask.mean()) < 0.9
+    assert 0.0 < float(out_w.mask[:3].mean()) < 0.9
+    # pixels showing a clipped triangle (one with a vertex nearer than the plane)
+    verts = project_vertices(meshes.vertices[obj], R, t, K)
+    tri = out_w.tri_id.reshape(6, -1, 1)
+    fidx = jnp.take_along_axis(meshes.faces[obj], jnp.maximum(tri, 0), axis=1)
+    z = jax.vmap(lambda v, f: v[f, 2])(verts, fidx)
+    clipped_px = np.asarray(jnp.sum((tri[..., 0] >= 0) & jnp.any(z <= 0.0, -1), 1))
+    assert np.all(clipped_px[:3] == 0) and np.all(clipped_px[3:] > 50), clipped_px
 
     target = render(meshes, obj, R, t + jnp.array([[0.002, -0.001, 0.003]]), K, **kw).rgb
 
@@ -270,6 +409,44 @@ def test_silhouette_gradient_of_mask_area():
     # disc of radius f r / sqrt(z^2 - r^2): d area / dz = -2 area z / (z^2 - r^2)
     expect = -2.0 * float(f(z)) * 0.46 / (0.46**2 - 0.04**2)
     assert float(g(z)) == pytest.approx(expect, rel=0.05)
+
+
+def test_clip_edge_gradients():
+    """A plate filling the view, cut by the near plane: the cut is the only outline in view.
+    It is not an object edge, so it gets no blending and no silhouette gradient (the mask
+    area's gradient is 0 though the area changes with the pose); inside the clipped triangles
+    the pose gradients of colour and depth match finite differences."""
+    quad = np.array([[-0.2, -0.2, 0.0], [0.2, -0.2, 0.0], [0.2, 0.2, 0.0], [-0.2, 0.2, 0.0]])
+    plate = _smooth_colors(trimesh.Trimesh(quad, [[0, 1, 2], [0, 2, 3]], process=False), 8.0)
+    meshes = _batch(plate)
+    obj = jnp.zeros(1, jnp.int32)
+    K = jnp.asarray(_intrinsics(20.0, 15.5, 15.5))[None]
+    R0 = jnp.asarray(_rotvec_np([1.0, 0.2, 0.0]), jnp.float32)
+    t0 = jnp.array([0.0, 0.0, 0.06])
+
+    @jax.jit
+    def image(p):
+        R = _rotvec(p[3:]) @ R0
+        out = render(meshes, obj, R[None], (t0 + p[:3])[None], K, height=32, width=32, near_m=0.05)
+        return out.rgb[0] @ jnp.array([1.0, 2.0, 3.0]) + out.depth[0], out.mask[0], out.tri_id[0]
+
+    z_cam = quad @ np.asarray(R0)[2] + float(t0[2])
+    assert np.all(np.min(z_cam[[[0, 1, 2], [0, 2, 3]]], 1) < 0.05)  # both triangles clipped
+    (value, mask), vjp = jax.vjp(lambda p: image(p)[:2], jnp.zeros(6))
+    tri = image(jnp.zeros(6))[2]
+    assert 0.3 < float(jnp.mean(tri >= 0)) < 0.9
+    np.testing.assert_array_equal(mask, (tri >= 0).astype(jnp.float32))
+    assert float(jnp.abs(vjp((jnp.zeros_like(value), jnp.ones_like(mask)))[0]).max()) == 0.0
+    h = jnp.zeros(6).at[2].set(1e-3)
+    assert float(jnp.sum(image(h)[1]) - jnp.sum(image(-h)[1])) != 0.0
+
+    for i, step in enumerate([1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3]):
+        e = jnp.zeros(6).at[i].set(step)
+        (v_plus, _, t_plus), (v_minus, _, t_minus) = image(e), image(-e)
+        keep = ((tri >= 0) & (t_plus == tri) & (t_minus == tri)).astype(jnp.float32)
+        fd = float(jnp.sum(keep * (v_plus - v_minus))) / (2 * step)
+        g = float(vjp((keep, jnp.zeros_like(mask)))[0][i])
+        assert abs(g - fd) <= 0.01 * abs(fd), (i, g, fd)
 
 
 def test_pose_fitting_converges():
@@ -433,3 +610,5 @@ def test_input_errors_name_the_argument():
         render(meshes, obj, R, t, K, background=jnp.zeros((2, 3)))
     with pytest.raises(TypeError, match="MeshBatch"):
         render([meshes], obj, R, t, K)
+    with pytest.raises(ValueError, match="near_m"):
+        render(meshes, obj, R, t, K, near_m=0.0)
