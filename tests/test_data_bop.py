@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -272,3 +273,86 @@ def test_paths_stay_inside_root(dataset_dir):
         bop.BopDataset(root, split=str(root / "train"))
     with pytest.raises(FileNotFoundError, match="split folder"):
         bop.BopDataset(root, split="train_pbr")
+
+
+def _smooth_noisy_bgr(h=H, w=W, seed=0):
+    yy, xx = np.mgrid[:h, :w]
+    noise = np.random.default_rng(seed).normal(0, 8, (h, w, 3))
+    return np.clip(np.stack([4 * xx, 5 * yy, 2 * (xx + yy)], -1) + noise, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("ext", ["jpg", "png"])
+def test_truncated_rgb_is_an_error_naming_the_file(dataset_dir, ext):
+    """A file cut to 60 % of its bytes: OpenCV's imread returns the decoded part of a JPEG (the
+    rest grey, a warning on stderr only); the reader refuses it, and a whole file still reads."""
+    root, _ = dataset_dir
+    rgb_dir = root / "train/000000/rgb"
+    (rgb_dir / "000000.png").unlink()
+    path = rgb_dir / f"000000.{ext}"
+    bgr = _smooth_noisy_bgr()
+    assert cv2.imwrite(str(path), bgr)
+    whole = path.read_bytes()
+    ds = bop.BopDataset(root, split="train")
+    np.testing.assert_array_equal(ds[0].rgb, cv2.imread(str(path))[..., ::-1])  # as OpenCV
+    if ext == "png":
+        np.testing.assert_array_equal(ds[0].rgb, bgr[..., ::-1])
+    path.write_bytes(whole[: int(0.6 * len(whole))])
+    with pytest.raises(bop.BopFormatError, match=rf"000000\.{ext}: truncated.*scene 0 image 0"):
+        ds[0]
+    assert ds[1].im_id == 3  # other images are unaffected
+
+
+def test_truncated_or_damaged_mask_is_an_error(dataset_dir):
+    root, _ = dataset_dir
+    path = root / "train/000000/mask_visib/000000_000001.png"
+    whole = path.read_bytes()
+    path.write_bytes(whole[: int(0.6 * len(whole))])
+    ds = bop.BopDataset(root, split="train")
+    with pytest.raises(bop.BopFormatError, match=r"000000_000001\.png: truncated"):
+        ds[0]
+    flipped = bytearray(whole)
+    flipped[len(whole) // 2] ^= 0x10  # inside IDAT: only the chunk's CRC notices
+    path.write_bytes(bytes(flipped))
+    with pytest.raises(bop.BopFormatError, match=r"000000_000001\.png: corrupt: CRC mismatch"):
+        ds[0]
+    assert bop.BopDataset(root, split="train", load_masks=False)[0].rgb.shape == (H, W, 3)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        [cv2.IMWRITE_JPEG_QUALITY, 95],
+        [cv2.IMWRITE_JPEG_PROGRESSIVE, 1],  # several scans with tables between them
+        [cv2.IMWRITE_JPEG_RST_INTERVAL, 2],  # restart markers inside the compressed data
+    ],
+)
+def test_jpeg_check_rejects_every_cut_and_accepts_whole_files(params):
+    data = cv2.imencode(".jpg", _smooth_noisy_bgr(), params)[1].tobytes()
+    assert bop._jpeg_problem(data) is None
+    assert bop._jpeg_problem(data + b"\0\0 bytes after EOI") is None  # as some cameras write
+    assert all(bop._jpeg_problem(data[:n]) for n in range(2, len(data)))
+
+
+def test_jpeg_check_is_not_fooled_by_a_thumbnail_eoi():
+    """A cut file that still holds an EXIF thumbnail (a whole JPEG inside APP1, ending in its
+    own 0xFFD9) is truncated: the walk skips the APP1 segment by its length."""
+    image = pytest.importorskip("PIL.Image")
+    import io
+
+    thumb = cv2.imencode(".jpg", _smooth_noisy_bgr(8, 8))[1].tobytes()
+    exif = image.Exif()
+    exif[0x010E] = "cut"
+    buf = io.BytesIO()
+    image.fromarray(_smooth_noisy_bgr()).save(buf, "JPEG", exif=exif.tobytes() + thumb)
+    data = buf.getvalue()
+    sos = data.index(b"\xff\xda")
+    assert thumb[-2:] == b"\xff\xd9" and data.find(thumb) < sos  # the thumbnail's EOI, early
+    assert bop._jpeg_problem(data) is None
+    assert all(bop._jpeg_problem(data[:n]) for n in range(2, len(data)))
+
+
+def test_png_check_rejects_every_cut():
+    for image in (_smooth_noisy_bgr(), (_smooth_noisy_bgr()[..., 0] > 99).astype(np.uint8)):
+        data = cv2.imencode(".png", image)[1].tobytes()
+        assert bop._png_problem(data) is None
+        assert all(bop._png_problem(data[:n]) for n in range(8, len(data)))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -299,10 +300,92 @@ def load_models_info(
     return out
 
 
+_JPEG_SOI, _PNG_SIGNATURE = b"\xff\xd8", b"\x89PNG\r\n\x1a\n"
+
+
+def _jpeg_problem(data: bytes) -> str | None:
+    """Why the JPEG bytes are incomplete, or None if their marker structure reaches EOI.
+
+    Walks the segments from SOI (each names its length) and, after every SOS, the entropy-coded
+    data up to the next marker (there 0xFF is only ever followed by 0x00 stuffing or a restart
+    marker RST0-7), until EOI (0xFFD9). A file cut anywhere runs out of bytes first. Looking
+    for 0xFFD9 at the end alone would reject valid files with bytes after EOI (some cameras
+    append data) and accept a cut file whose EXIF thumbnail ends in its own EOI. libjpeg
+    itself only warns on stderr ("Premature end of JPEG file") and returns the decoded part
+    with the rest grey. Flipped bits inside the entropy-coded data are not detectable: JPEG
+    has no checksum.
+    """
+    n, pos = len(data), 2
+    while True:
+        if pos + 2 > n:
+            return "truncated: the file ends before the end-of-image marker"
+        if data[pos] != 0xFF:
+            return f"corrupt: no segment marker at byte {pos}"
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            pos += 1
+            continue
+        if marker == 0xD9:
+            return None
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # TEM, RSTn: no length field
+            pos += 2
+            continue
+        if pos + 4 > n:
+            return "truncated: the file ends inside a segment header"
+        length = int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if length < 2:
+            return f"corrupt: segment 0xFF{marker:02X} at byte {pos} has length {length}"
+        pos += 2 + length
+        if marker == 0xDA:
+            while True:
+                pos = data.find(b"\xff", pos)
+                if pos < 0 or pos + 1 >= n:
+                    return "truncated: the file ends inside the compressed image data"
+                nxt = data[pos + 1]
+                if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                    pos += 2
+                elif nxt == 0xFF:
+                    pos += 1
+                else:
+                    break
+
+
+def _png_problem(data: bytes) -> str | None:
+    """Why the PNG bytes are incomplete or damaged, or None: every chunk (length, type, data,
+    CRC-32) must be whole with a matching CRC, the last one IEND. The CRCs also catch flipped
+    bits anywhere in the file, which the format (unlike JPEG) makes detectable."""
+    n, pos = len(data), len(_PNG_SIGNATURE)
+    while pos < n:
+        if pos + 12 > n:
+            return f"truncated: a chunk header at byte {pos} is cut"
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        end = pos + 12 + length
+        if end > n:
+            return f"truncated: chunk {kind!r} at byte {pos} needs {end - n} more bytes"
+        if zlib.crc32(data[pos + 4 : end - 4]) != int.from_bytes(data[end - 4 : end], "big"):
+            return f"corrupt: CRC mismatch in chunk {kind!r} at byte {pos}"
+        if kind == b"IEND":
+            return None
+        pos = end
+    return "truncated: no IEND chunk"
+
+
 def _read_image(path: Path, flags: int, where: str, alt: str = "") -> np.ndarray:
+    """Decodes an image file, refusing truncated or damaged JPEG / PNG files (`_jpeg_problem`,
+    `_png_problem`) instead of returning the part that decodes. Other formats: as OpenCV reads
+    them."""
     if not path.is_file():
         raise FileNotFoundError(f"missing image {path}{alt}{where}")
-    im = cv2.imread(str(path), flags)
+    data = path.read_bytes()
+    problem = None
+    if data.startswith(_JPEG_SOI):
+        problem = _jpeg_problem(data)
+    elif data.startswith(_PNG_SIGNATURE):
+        problem = _png_problem(data)
+    if problem is not None:
+        raise BopFormatError(f"{path}: {problem}{where}")
+    im = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if im is None:
         raise BopFormatError(f"{path}: cannot decode image{where}")
     return im
