@@ -11,8 +11,10 @@ cores. It proves the loop, not the method: such a short run neither detects nor 
 Beyond the paper, for nets from random weights: zoom-in crops (objects fill the crop whatever
 their size), L_update (MARN's outputs supervised by the ideal update) and L_flow (FlowNetS
 supervised by the true render -> real flow), kappa = 0 (the paper's kappa L_orth dwarfs
-gamma L_ref at init and drives the attention maps to one-hot; measured in issue 13), Adam at
-1e-3 (with direct supervision; L_ref alone needs <= 3e-4).
+gamma L_ref at init and drives the attention maps to one-hot; measured in issue 13), L_update
+without its rotation term and Adam at 3e-4 (on precomputed crops, with the rotation term or at
+1e-3 a net from scratch learns nothing on held-out crops; without it, at 3e-4, it learns the
+centre shift and depth: bench/NOTES.md, 2026-12-17).
 """
 
 from jaxpose.config import Config, override
@@ -41,11 +43,12 @@ def get_config() -> Config:
             "loss.num_points": 1000,
             "loss.kappa": 0.0,
             "loss.update_weight": 1.0,
+            "loss.update_rot_weight": 0.0,
             "loss.flow_weight": 1.0,
             "train.batch_size": 2,
             "train.steps": 150,
             "train.warmup_steps": 10,
-            "train.learning_rate": 1e-3,
+            "train.learning_rate": 3e-4,
             "train.train_iterations": 1,
             "train.freeze_flow_epochs": 0,
             "train.log_every": 10,

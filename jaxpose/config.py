@@ -29,6 +29,7 @@ class ModelConfig:
 
     ppn_width: float = 1.0
     marn_width: float = 1.0
+    marn_pose_width: float = 0.0  # width of MARN's residual pose block alone (0: marn_width)
     d_em: int = 32  # per-pixel embedding channels of the ResNet18 branch
     num_attention_maps: int = 8  # N; (d_em + 2) N = 272 channels into the pose block
     variant: int = 4  # MARN ablation variant 1-4 (paper, Sec. ablation); 4 = production
@@ -101,6 +102,9 @@ class LossConfig:
     # L_update, supervision of MARN's raw outputs by the ideal update to the ground truth, and
     # L_flow, end-point error of FlowNetS against the true render -> real flow
     update_weight: float = 0.0
+    # weight of L_update's rotation term: early on rotation cannot be read from the crops yet and
+    # its noisy gradient swamps the translation terms (bench/NOTES.md, issue 13)
+    update_rot_weight: float = 1.0
     flow_weight: float = 0.0
     orth_warmup_steps: int = 0  # kappa ramps linearly from 0 over these steps
 
@@ -283,6 +287,9 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("train.marn_gt_fraction must lie in [0, 1]")
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
+    m = cfg.model
+    if min(m.ppn_width, m.marn_width) <= 0 or m.marn_pose_width < 0:
+        raise ConfigError("model.*_width must be > 0 (model.marn_pose_width: >= 0, 0 = marn_width)")
     return cfg
 
 

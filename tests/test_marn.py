@@ -81,6 +81,22 @@ def test_variant_shapes(variant, top, pose_in, n_maps):
         assert out["attention"].shape == (B, 128, 64, n_maps)
 
 
+def test_pose_width_sizes_the_pose_block_alone():
+    x = jax.ShapeDtypeStruct((B, 64, 64, 3), jnp.float32)
+    narrow = jax.eval_shape(MARN(width=WIDTH).init, _key(), x, x)["params"]
+    wide = jax.eval_shape(MARN(width=WIDTH, pose_width=0.25).init, _key(), x, x)["params"]
+    assert [wide["pose_block"][f"conv{k}"]["kernel"].shape[3] for k in range(3)] == [32, 8, 8]
+    assert wide["pose_block"]["fc"]["kernel"].shape == (8 * 8 * 8, 64)
+    assert wide["pose_block"]["rot_fc"]["kernel"].shape == (64, 32)
+    assert narrow["pose_block"]["conv0"]["kernel"].shape == (3, 3, 272, 8)
+    same = jax.tree_util.tree_map(
+        lambda a: a.shape, {k: narrow[k] for k in narrow if k != "pose_block"}
+    )
+    assert same == jax.tree_util.tree_map(
+        lambda a: a.shape, {k: wide[k] for k in wide if k != "pose_block"}
+    )
+
+
 def test_bad_inputs_raise():
     x = jnp.zeros((1, 48, 64, 3))
     with pytest.raises(ValueError, match="divisible by 64"):

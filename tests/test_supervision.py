@@ -79,6 +79,23 @@ def test_update_loss_is_zero_at_the_ideal_and_ignores_symmetric_rotation():
     assert float(supervision.update_loss(at_clamp, far, ~sym, mask, **kw_clamped)) < 1e-10
 
 
+def test_update_loss_rotation_weight():
+    n = 4
+    R, t, R_gt, t_gt = _poses(n, 5)
+    K = np.broadcast_to(K_NP, (n, 3, 3))
+    target = supervision.ideal_update(R, t, R_gt, t_gt, K, zoom=True)
+    kw = dict(dc_unit_px=8.0, dz_unit=0.1, max_dc_px=1e4, max_dz=MAX_DZ_LOG)
+    sym, mask = np.zeros(n, bool), np.ones(n, bool)
+    dq_err = np.array([[0.02, -0.3, 0.0, 0.05]])
+    pred = dict(target, dq=target["dq"] + dq_err, dz=target["dz"] + 0.2)
+    huber = lambda x: np.where(np.abs(x) < 1, 0.5 * x * x, np.abs(x) - 0.5)  # noqa: E731
+    rot = huber(np.array([0.2, -3.0, 0.0, 0.5])).sum()  # dq errors / DQ_UNIT 0.1
+    depth = huber(2.0)
+    for w in (1.0, 0.25, 0.0):
+        got = float(supervision.update_loss(pred, target, sym, mask, rot_weight=w, **kw))
+        np.testing.assert_allclose(got, w * rot + depth, rtol=1e-4)
+
+
 def _flow_reference(depth, K, R, t, R_gt, t_gt, depth_gt, rel_tol=0.02, abs_tol=0.005):
     """float64 loops: back-project, move, re-project, z-test at the nearest pixel."""
     n, h, w = depth.shape

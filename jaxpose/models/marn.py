@@ -28,10 +28,12 @@ Choices the paper leaves open (all fields):
   in the unit the pipeline reads it in: metres for fixed crops, log depth ratio for zoom-in
   crops), so the first prediction is exactly the identity update. dq is not normalised
   (``geometry.quat_to_rotmat`` normalises).
-- Pose block sizes (``pose_block_sizes``) scale with ``width``: at 1/16 width 272 -> 8 -> 2 -> 8
-  channels and a 16-unit FC. Floors for tiny widths were tried and not kept: they changed the
-  finite-difference agreement of the gradient into PPN (tests/test_train.py) in a way not yet
-  understood, and no learning run showed them to help (bench/NOTES.md).
+- Pose block sizes (``pose_block_sizes``) scale with ``width``, or with ``pose_width`` where it
+  is set: at 1/16 width 272 -> 8 -> 2 -> 8 channels and a 16-unit FC, which on precomputed
+  crops did not move off the identity in 150 steps where a 1/4-width pose block (32 -> 8 -> 8,
+  64-unit FC) began to learn (bench/NOTES.md, 2026-12-17). Floors for tiny widths were tried
+  and not kept: they changed the finite-difference agreement of the gradient into PPN
+  (tests/test_train.py) in a way not yet understood.
 - The flatten + FC ties the parameter shapes to the crop size: init and apply with the same H x W.
 
 Ablation variants (``variant``, paper's table):
@@ -148,6 +150,7 @@ class MARN(nn.Module):
     attention_scale_hw: bool = True
     flow_feature_scale: float = 1.0 / 20.0
     flownet_batch_norm: bool = False  # FlowNetS-BN layout (checkpoints exist with and without)
+    pose_width: float | None = None  # the pose block's own width (None: `width`)
 
     def _check_inputs(self, render: jnp.ndarray, image: jnp.ndarray) -> None:
         if self.variant not in (1, 2, 3, 4):
@@ -205,7 +208,8 @@ class MARN(nn.Module):
                     name="attention",
                 )(F_w, F_im_plus)
 
-        conv_channels, fc_features, head_features = pose_block_sizes(self.width)
+        pose_width = self.width if self.pose_width is None else self.pose_width
+        conv_channels, fc_features, head_features = pose_block_sizes(pose_width)
         raw_q, raw_t = ResidualPoseBlock(
             conv_channels=conv_channels,
             fc_features=fc_features,
