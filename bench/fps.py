@@ -32,7 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxpose.config import Config, override
-from jaxpose.pipeline import ObjectSet, PoseModel, estimate_poses
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import PoseModel, detect, estimate_poses
 
 HEIGHT, WIDTH = 480, 640
 K_LINEMOD = np.array(
@@ -132,7 +133,7 @@ def run(args) -> list[dict]:
 
                     def fn(v, o, img, K, iterations=iterations, model=model):
                         if iterations == 0:
-                            return ppn_only(model, v, o, img, K)
+                            return detect(model, v, o, img, K)
                         return estimate_poses(model, v, o, img, K, iterations)
 
                     try:
@@ -204,23 +205,6 @@ def stage_rows(args, objects, dtype: str) -> list[dict]:
                 rows.append(row)
                 print(format_row(row), flush=True)
     return rows
-
-
-def ppn_only(model, variables, objects, images, K):
-    from jaxpose import decode
-    from jaxpose.pipeline import prepare_ppn_input
-
-    image_416, K_416 = prepare_ppn_input(images, K)
-    out = model.ppn.apply(variables["ppn"], image_416, train=False)
-    p = model.cfg.pipeline
-    return decode.decode(
-        out,
-        K_416,
-        objects.box_corners(),
-        max_detections=p.max_detections,
-        conf_threshold=p.conf_threshold,
-        nms_iou=p.nms_iou,
-    )
 
 
 HEADER = (

@@ -64,7 +64,7 @@ learn)
   # to decide; small nets leave the GPU idle, so the variants share it (LEARN_PARALLEL at a
   # time); logs and JSON end in one learn.tgz ($OUT brings back at most 8 files)
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
-  $py -c "from jaxpose.config import load_config; from jaxpose.train import build_datasets; \
+  $py -c "from jaxpose.config import load_config; from jaxpose.data.datasets import build_datasets; \
 build_datasets(load_config('configs/tiny'))" 2>&1 | tail -1
   common="--config configs/tiny --steps ${LEARN_STEPS:-2000} --minutes ${LEARN_MINUTES:-4} \
     --score-every ${LEARN_SCORE_EVERY:-500} --score-images 48"

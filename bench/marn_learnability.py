@@ -2,9 +2,9 @@
 
 MARN alone (PPN untouched) trains on fresh batches of the training split (augmented as the
 config says), from perturbed ground truth only (`train.marn_gt_fraction=1`), on the objective
-of `train.py` (`compute_losses`: gamma L_ref + kappa L_orth + the config's L_update and
+of `jaxpose.objective` (`compute_losses`: gamma L_ref + kappa L_orth + the config's L_update and
 L_flow weights; PPN's terms carry no gradient here), with BatchNorm in training mode and the
-optimiser and schedule of `train.make_optimizer`. Every `--score-every` steps it scores
+optimiser and schedule of `checkpoints.make_optimizer`. Every `--score-every` steps it scores
 held-out images (`--score val`: the last `--val-scenes` scenes of the training split, which
 training then leaves out; `--score test`: the test split) in inference mode: each
 ground-truth pose perturbed as in training with fixed keys, then refined. The answer is
@@ -31,22 +31,20 @@ import numpy as np
 import optax
 
 from jaxpose import losses
+from jaxpose.checkpoints import init_key, make_optimizer, total_steps
 from jaxpose.config import load_config, to_dict
 from jaxpose.data.bop import hold_out_scenes
+from jaxpose.data.datasets import build_datasets, make_augment
 from jaxpose.data.loader import Loader
-from jaxpose.pipeline import ObjectSet, PoseModel, refine
-from jaxpose.train import (
-    build_datasets,
+from jaxpose.objective import (
     compute_losses,
     device_batch,
-    init_key,
     lambdas_for_epoch,
-    make_augment,
-    make_optimizer,
     orth_scale,
-    total_steps,
     training_perturbation,
 )
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import PoseModel, refine
 
 
 def score_fn(model: PoseModel, iterations: int):

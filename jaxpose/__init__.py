@@ -1,1 +1,41 @@
-"""jaxpose: differentiable PPN + MARN 6D object pose estimation in JAX."""
+"""jaxpose: differentiable PPN + MARN 6D object pose estimation in JAX.
+
+The public API, imported on first use (JAX, Flax, orbax and the renderer take seconds to
+load; `import jaxpose` alone loads none of them):
+
+    estimate = jaxpose.make_estimator(variables, objects, K, cfg)
+    poses = estimate(images)
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from jaxpose.checkpoints import load_trained
+    from jaxpose.config import load_config
+    from jaxpose.objects import ObjectSet
+    from jaxpose.pipeline import PoseModel, make_estimator
+
+__all__ = ["ObjectSet", "PoseModel", "load_config", "load_trained", "make_estimator"]
+
+_HOME = {
+    "ObjectSet": "jaxpose.objects",
+    "PoseModel": "jaxpose.pipeline",
+    "load_config": "jaxpose.config",
+    "load_trained": "jaxpose.checkpoints",
+    "make_estimator": "jaxpose.pipeline",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOME:
+        raise AttributeError(f"module 'jaxpose' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_HOME[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

@@ -31,7 +31,15 @@ from jax.typing import ArrayLike
 
 from jaxpose.geometry import project_box, quat_normalize, quat_to_rotmat, translation_from_center
 
-__all__ = ["Detections", "box_iou", "center_to_cell", "cell_center_px", "decode", "nms_keep"]
+__all__ = [
+    "Detections",
+    "box_iou",
+    "center_to_cell",
+    "cell_center_px",
+    "decode",
+    "nms_keep",
+    "pose_at_cell",
+]
 
 PPN_IMAGE_SIZE = 416
 
@@ -137,6 +145,27 @@ def _check(name: str, x: Array, shape: tuple) -> None:
         raise ValueError(f"{name}: expected shape {want}, got {tuple(x.shape)}")
 
 
+def pose_at_cell(
+    quat: Array,
+    offset: Array,
+    t_z_m: Array,
+    cell_ij: Array,
+    K_416: Array,
+    S: int,
+    image_size: int = PPN_IMAGE_SIZE,
+) -> tuple[Array, Array, Array]:
+    """The pose that PPN's outputs gathered at cells give (the grid convention above).
+
+    quat `(..., 4)` any scale, offset `(..., 2)` (x, y), t_z_m `(...)` metres, cell_ij `(..., 2)`
+    int (row i, column j) of an S x S grid, K_416 `(..., 3, 3)`. Returns R `(..., 3, 3)`,
+    t `(..., 3)` metres in the camera of K_416, and the centre `(..., 2)` in 416-image pixels.
+    """
+    center = (cell_ij[..., ::-1].astype(offset.dtype) + offset) * (image_size / S)
+    R = quat_to_rotmat(quat)
+    t = translation_from_center(center, t_z_m, K_416)
+    return R, t, center
+
+
 def decode(
     outputs: Mapping[str, ArrayLike],
     K_416: ArrayLike,
@@ -188,10 +217,9 @@ def decode(
     k = min(N, max(int(max_candidates), 1))
     dtype = conf.dtype
 
-    center = cell_center_px(offset, image_size)  # (B, S, S, C, 2)
     flat = {
         "quat": quat.reshape(B, N, 4),
-        "center": center.reshape(B, N, 2),
+        "offset": offset.reshape(B, N, 2),
         "t_z": t_z.reshape(B, N),
         "conf": conf.reshape(B, N),
     }
@@ -205,10 +233,11 @@ def decode(
         rank_score = jnp.where(above, f["conf"], -jnp.inf)
         _, top = jax.lax.top_k(rank_score, k)  # (k,) sorted by decreasing score
         q = quat_normalize(f["quat"][top])
-        R = quat_to_rotmat(q)
-        c = f["center"][top]
         tz = f["t_z"][top]
-        t = translation_from_center(c, tz, jnp.broadcast_to(K, (k, 3, 3)))
+        cell_ij = jnp.stack([row_all[top], col_all[top]], axis=-1)
+        R, t, c = pose_at_cell(
+            q, f["offset"][top], tz, cell_ij, jnp.broadcast_to(K, (k, 3, 3)), S, image_size
+        )
         cls = cls_all[top]
         uv, _ = project_box(jnp.broadcast_to(K, (k, 3, 3)), R, t, corners[cls])
         box = jnp.concatenate([jnp.min(uv, axis=-2), jnp.max(uv, axis=-2)], axis=-1)

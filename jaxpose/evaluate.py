@@ -5,6 +5,10 @@
         --labels v1 v2 v3 v4 --out eval/ablation          # the paper's ablation table
     python -m jaxpose.evaluate --checkpoint runs/tiny --init perturbed-gt   # MARN alone
 
+Each evaluation writes its own folder, `CHECKPOINT/eval/<init>_it<T>` (e.g. `eval/ppn_it2`,
+`eval/perturbed-gt_it4`) unless --out names one, so a second evaluation does not replace the
+first; `python -m jaxpose.plots --run CHECKPOINT` draws every one it finds there.
+
 `evaluate_dataset` runs the estimator over a BOP split and scores PPN alone (stage 0) and the
 pose after each refinement iteration (stages 1..T). Matching follows the BOP convention: for
 each ground-truth instance, the highest-scoring not-yet-used valid estimate of the same object
@@ -30,7 +34,7 @@ import math
 import sys
 import time
 import types
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +43,10 @@ import numpy as np
 
 from jaxpose import metrics
 from jaxpose.bop_results import BopEstimate, result_filename, write_bop_results
-from jaxpose.pipeline import ObjectSet, PoseModel, jitted_estimator
+from jaxpose.checkpoints import load_trained
+from jaxpose.objective import training_perturbation
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import PoseModel, jitted_estimator, refine
 
 # Metric columns (keys of metrics.METRIC_LABELS) of each benchmark's tables (paper, Sec. 4).
 DATASET_METRICS: dict[str, tuple[str, ...]] = {
@@ -285,9 +292,6 @@ def evaluate_dataset(
 
 @functools.cache
 def _jitted_perturb_and_refine(model: PoseModel, iterations: int):
-    from jaxpose.pipeline import refine
-    from jaxpose.train import training_perturbation
-
     @jax.jit
     def run(marn_vars, objects, image, K, R, t, obj_idx, key):
         diameter = objects.meshes.diameter[obj_idx]
@@ -380,7 +384,21 @@ def render_stages(
     metric the per-object table with the stages side by side."""
     blocks = [render_means(tables, metric_keys, markdown=markdown, row_title="Stage")]
     blocks += [metrics.render_comparison(tables, metric=m, markdown=markdown) for m in metric_keys]
-    return "\n\n".join(blocks)
+    return "\n\n".join(blocks + symmetric_note(tables.values(), markdown))
+
+
+SYMMETRIC_NOTE = (
+    "* symmetric object: ADD(-S) uses ADD-S (mean distance to the nearest model point), 2D-Proj "
+    "the best of its listed symmetries"
+)
+
+
+def symmetric_note(tables: Iterable[metrics.EvalTable], markdown: bool = False) -> list[str]:
+    """[the footnote explaining the `*` after object names] if a table has a symmetric
+    object, else []."""
+    if not any(r.symmetric for t in tables for r in t.objects):
+        return []
+    return ["\\" + SYMMETRIC_NOTE if markdown else SYMMETRIC_NOTE]  # a bare * starts a list
 
 
 def render_means(
@@ -444,7 +462,7 @@ def render_ablation(runs: Sequence[RunResult], markdown: bool = False) -> str:
     head = ["Variant", "Flow vectors", "Visual features", "Attention maps", "Stage"]
     blocks = [render_means(finals, keys, markdown, "Run", extra, head)]
     blocks += [metrics.render_comparison(finals, metric=m, markdown=markdown) for m in keys]
-    return "\n\n".join(blocks)
+    return "\n\n".join(blocks + symmetric_note(finals.values(), markdown))
 
 
 # ----------------------------------------------------------------------------- files
@@ -543,6 +561,13 @@ def write_outputs(runs: Sequence[RunResult], out: Path, all_stages: bool = False
 # ----------------------------------------------------------------------------- CLI
 
 
+def default_out(checkpoint: str | Path, init: str, runs: Sequence[RunResult]) -> Path:
+    """CHECKPOINT/eval/<init>_it<T>: one folder per kind of evaluation (T: the iterations run,
+    the config's unless --iterations says otherwise), so `--init perturbed-gt` and `--init ppn`
+    do not overwrite each other."""
+    return Path(checkpoint) / "eval" / f"{init}_it{len(runs[0].result['stages']) - 1}"
+
+
 def eval_dataset_for(cfg: Any, test_ds: Any, args: argparse.Namespace) -> Any:
     """The split to evaluate: the run's held-out split unless --dataset-root / --split /
     --targets / --min-visib say otherwise (same objects, in the model's order; no masks)."""
@@ -582,7 +607,8 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.ArgumentParser, arg
                    "truth perturbed as in training (MARN alone)")  # fmt: skip
     p.add_argument("--perturb-seed", type=int, default=0, help="seed of --init perturbed-gt")
     p.add_argument("--max-images", type=int, default=None, help="at most this many (spread)")
-    p.add_argument("--out", default=None, help="output folder (default CHECKPOINT/eval)")
+    p.add_argument("--out", default=None, help="output folder (default "
+                   "CHECKPOINT/eval/<init>_it<iterations>, e.g. eval/ppn_it2)")  # fmt: skip
     p.add_argument("--all-stages", action="store_true", help="a BOP CSV for every stage")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
@@ -603,8 +629,6 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.ArgumentParser, arg
 
 
 def main(argv: Sequence[str] | None = None) -> list[RunResult]:
-    from jaxpose.train import load_trained
-
     parser, args = parse_args(argv)
     runs = []
     for ckpt, label in zip(args.checkpoint, args.labels, strict=True):
@@ -640,10 +664,16 @@ def main(argv: Sequence[str] | None = None) -> list[RunResult]:
     if len(runs) > 1:
         print("\n== ablation (last iteration)\n")
         print(render_ablation(runs))
-    out = Path(args.out) if args.out else Path(args.checkpoint[0]) / "eval"
+    out = Path(args.out) if args.out else default_out(args.checkpoint[0], args.init, runs)
     paths = write_outputs(runs, out, all_stages=args.all_stages)
     print("\nwrote " + ", ".join(str(p) for p in paths))
     return runs
+
+
+def cli() -> None:
+    """The `jaxpose-evaluate` console script: `main` without its return value, which the
+    script's wrapper would hand to sys.exit (printed, exit status 1)."""
+    main()
 
 
 if __name__ == "__main__":

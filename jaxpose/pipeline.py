@@ -33,42 +33,10 @@ from jaxpose import crops, decode, geometry
 from jaxpose.config import Config
 from jaxpose.models.marn import MARN
 from jaxpose.models.ppn import PPN
-from renderers import MeshBatch, render
+from jaxpose.objects import ObjectSet
+from renderers import render
 
 PPN_INPUT = decode.PPN_IMAGE_SIZE  # YOLOv2 input side 416; grid S = 416 / 32 = 13
-
-
-@struct.dataclass
-class ObjectSet:
-    """The objects of a dataset, padded and stacked so one jitted pipeline serves them all.
-
-    meshes: the renderer's MeshBatch (vertices, faces, colours, `points` (O, M, 3) m,
-      `diameter` (O,) m, `bbox_min`/`bbox_max` (O, 3) m).
-    symmetric: (O,) bool, objects scored with ADD-S / trained with L_pose,sym.
-    """
-
-    meshes: MeshBatch
-    symmetric: jax.Array
-
-    @property
-    def num_classes(self) -> int:
-        return int(self.symmetric.shape[0])
-
-    def box_corners(self) -> jax.Array:
-        """(O, 8, 3) corners of each model's 3D bounding box, metres."""
-        return geometry.box_corners(self.meshes.bbox_min, self.meshes.bbox_max)
-
-    @classmethod
-    def from_dataset(cls, dataset: Any, num_points: int, seed: int = 0) -> ObjectSet:
-        """Load, convert (mm -> m) and stack the models of a BopDataset (obj_ids order)."""
-        from renderers import load_mesh, stack_meshes
-
-        meshes = [load_mesh(dataset.model_path(o), units="mm") for o in dataset.obj_ids]
-        symmetric = [bool(dataset.models_info[o].symmetric) for o in dataset.obj_ids]
-        return cls(
-            meshes=stack_meshes(meshes, num_points=num_points, seed=seed),
-            symmetric=jnp.asarray(symmetric, bool),
-        )
 
 
 @struct.dataclass
@@ -117,6 +85,7 @@ class PoseModel:
         m, p = self.cfg.model, self.cfg.pipeline
         return MARN(
             width=m.marn_width,
+            pose_width=m.marn_pose_width or None,
             d_em=m.d_em,
             num_attention_maps=m.num_attention_maps,
             variant=m.variant,
@@ -402,6 +371,30 @@ def refine(
     )
 
 
+def detect(
+    model: PoseModel,
+    variables: Any,
+    objects: ObjectSet,
+    images: jax.Array,
+    K: jax.Array,
+) -> decode.Detections:
+    """PPN + decode alone, inference mode: the detections refinement starts from.
+
+    images (B, H, W, 3) float32 [0, 1], K (B, 3, 3) -> Detections (B, D =
+    `pipeline.max_detections`), poses in the input camera."""
+    p = model.cfg.pipeline
+    image_416, K_416 = prepare_ppn_input(images, K)
+    out = model.ppn.apply(variables["ppn"], image_416, train=False)
+    return decode.decode(
+        out,
+        K_416,
+        objects.box_corners(),
+        max_detections=p.max_detections,
+        conf_threshold=p.conf_threshold,
+        nms_iou=p.nms_iou,
+    )
+
+
 def estimate_poses(
     model: PoseModel,
     variables: Any,
@@ -413,26 +406,29 @@ def estimate_poses(
     """PPN + decode + refinement, inference mode.
 
     images (B, H, W, 3) float32 [0, 1], K (B, 3, 3)."""
-    cfg = model.cfg
-    p = cfg.pipeline
-    iterations = p.iterations if iterations is None else iterations
-    image_416, K_416 = prepare_ppn_input(images, K)
-    out = model.ppn.apply(variables["ppn"], image_416, train=False)
-    det = decode.decode(
-        out,
-        K_416,
-        objects.box_corners(),
-        max_detections=p.max_detections,
-        conf_threshold=p.conf_threshold,
-        nms_iou=p.nms_iou,
-    )
+    return estimate_with_records(model, variables, objects, images, K, iterations)[0]
+
+
+def estimate_with_records(
+    model: PoseModel,
+    variables: Any,
+    objects: ObjectSet,
+    images: jax.Array,
+    K: jax.Array,
+    iterations: int | None = None,
+) -> tuple[Poses, StepRecord]:
+    """`estimate_poses` and what each refinement iteration saw and did: the StepRecords
+    stacked (T, N = B * D, ...), instance n = b * D + d (render, real crop, K_crop, MARN's
+    outputs at the pose it started from)."""
+    iterations = model.cfg.pipeline.iterations if iterations is None else iterations
+    det = detect(model, variables, objects, images, K)
     ref = refine(
         model, variables["marn"], objects, images, K, det.R, det.t, det.class_idx, iterations
     )
     b, d = det.class_idx.shape
     R_iters = ref.R_iters.reshape(b, d, iterations + 1, 3, 3)
     t_iters = ref.t_iters.reshape(b, d, iterations + 1, 3)
-    return Poses(
+    poses = Poses(
         R=R_iters[:, :, -1],
         t=t_iters[:, :, -1],
         obj_idx=det.class_idx,
@@ -441,6 +437,7 @@ def estimate_poses(
         R_iters=R_iters,
         t_iters=t_iters,
     )
+    return poses, ref.records
 
 
 def _as_float_images(images: jax.Array) -> jax.Array:
@@ -499,18 +496,22 @@ def check_camera(camera: Any) -> tuple[np.ndarray, int | None, int | None]:
 
 
 @functools.cache
-def jitted_estimator(model: PoseModel, iterations: int) -> Callable[..., Poses]:
-    """`(variables, objects, K (3, 3) or (B, 3, 3), images) -> Poses`, jitted once per model.
+def jitted_estimator(
+    model: PoseModel, iterations: int, with_records: bool = False
+) -> Callable[..., Any]:
+    """`(variables, objects, K (3, 3) or (B, 3, 3), images) -> Poses`, jitted once per model
+    (with_records: `-> (Poses, StepRecord)`, as `estimate_with_records`).
 
     Cached on the (hashable, static) model and iteration count, so estimators made for new
     variables or cameras reuse the compiled function.
     """
+    estimate = estimate_with_records if with_records else estimate_poses
 
     @jax.jit
     def run(variables, objects, K, images):
         images = _as_float_images(images)
         K_b = jnp.broadcast_to(K, (images.shape[0], 3, 3))
-        return estimate_poses(model, variables, objects, images, K_b, iterations)
+        return estimate(model, variables, objects, images, K_b, iterations)
 
     return run
 

@@ -6,12 +6,14 @@
     python -m jaxpose.predict --checkpoint runs/tiny --sample 0 --out pred.png
 
 As the paper's figures: predictions as cyan 3D bounding boxes, ground truth red, plus (green)
-the outline of the object rendered at the predicted pose. An image inside a BOP scene folder
-(`SCENE/rgb/IMID.png`) takes its camera and ground truth from `SCENE/scene_camera.json` and
-`SCENE/scene_gt.json` unless --camera / --gt are given; `--sample N` takes sample N of the run's
-held-out split. `--strip` writes, per detection and refinement iteration, what MARN sees:
-the render at the current pose | the masked real crop | both blended | the flow (variants 2-4)
-| the attention maps (variants 3-4, colour-mapped over the real crop).
+the object rendered at the predicted pose (its silhouette tinted, its outline drawn over the
+boxes); PPN's pose before refinement yellow; a legend bar under the image says which is which.
+An image inside a BOP scene folder (`SCENE/rgb/IMID.png`) takes its camera and ground truth
+from `SCENE/scene_camera.json` and `SCENE/scene_gt.json` unless --camera / --gt are given;
+`--sample N` takes sample N of the run's held-out split. `--strip` writes, per detection and
+refinement iteration, what MARN sees: the render at the current pose | the masked real crop |
+both blended | the flow (variants 2-4) | the attention maps (variants 3-4, colour-mapped over
+the real crop).
 
 Camera files (JSON): {"K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]} or {"K": 9 numbers} or
 {"cam_K": 9 numbers} (a scene_camera.json record) or {"fx", "fy", "cx", "cy"} (BOP camera.json),
@@ -25,7 +27,6 @@ Colours are RGB; images are drawn as uint8 RGB and written with OpenCV (converte
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import sys
 from collections.abc import Sequence
@@ -38,12 +39,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxpose import crops, geometry
-from jaxpose.pipeline import ObjectSet, PoseModel, jitted_estimator
+from jaxpose import geometry
+from jaxpose.checkpoints import load_trained
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import PoseModel, StepRecord, jitted_estimator
 
-CYAN = (0, 255, 255)  # predicted boxes
+CYAN = (0, 255, 255)  # predicted boxes (after refinement)
 RED = (255, 0, 0)  # ground-truth boxes
-GREEN = (0, 255, 0)  # outline of the render at the predicted pose
+GREEN = (0, 255, 0)  # outline (and tint) of the render at the predicted pose
+YELLOW = (255, 255, 0)  # PPN's boxes, before refinement
+LABEL_BACKGROUND = (0, 0, 0)
+LEGEND_BACKGROUND = (32, 32, 32)
 # Box edges join corners that differ in one coordinate (geometry.box_corners: bit 2 x, 1 y, 0 z).
 BOX_EDGES = tuple((a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1)
 _MAX_PX = 1e5  # far outside any image, small enough for OpenCV's integer coordinates
@@ -271,12 +277,72 @@ def line_thickness(hw: tuple[int, ...]) -> int:
     return max(1, round(min(hw[0], hw[1]) / 240))
 
 
-def _label(image: np.ndarray, text: str, xy: tuple[int, int], color, scale: float = 0.35) -> None:
+def _label(
+    image: np.ndarray,
+    text: str,
+    xy: tuple[int, int],
+    color,
+    scale: float = 0.35,
+    background: tuple[int, int, int] | None = None,
+) -> None:
+    """Text with its baseline at xy (kept inside the image); on a filled `background` box, so
+    it reads on any image."""
     h, w = image.shape[:2]
-    (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-    x = int(np.clip(xy[0], 0, max(w - tw, 0)))
-    y = int(np.clip(xy[1], th, h - 2))
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x = int(np.clip(xy[0], 1, max(w - tw - 1, 1)))
+    y = int(np.clip(xy[1], th + 1, h - base - 1))
+    if background is not None:
+        cv2.rectangle(image, (x - 1, y - th - 1), (x + tw, y + base), background, -1)
     cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+
+
+def _font_scale(hw: tuple[int, ...]) -> float:
+    """Label text size: 0.4 (about 9 px high) up to 320 px, then growing with the image."""
+    return max(0.4, 0.3 * min(hw[0], hw[1]) / 240)
+
+
+def legend_entries(
+    ground_truth: bool, iterations: int, outline: bool = True
+) -> list[tuple[tuple[int, int, int], str]]:
+    """(colour, text) of what `draw_poses` drew, for `add_legend`: iterations 0 means the
+    cyan boxes are PPN's poses (there is nothing refined)."""
+    entries = [(RED, "ground truth")] if ground_truth else []
+    if iterations > 0:
+        entries.append((YELLOW, "PPN"))
+        entries.append((CYAN, f"refined ({iterations} it.)"))
+    else:
+        entries.append((CYAN, "PPN (no refinement)"))
+    if outline:
+        entries.append((GREEN, "render at " + ("refined" if iterations > 0 else "PPN") + " pose"))
+    return entries
+
+
+def add_legend(
+    image: np.ndarray, entries: Sequence[tuple[tuple[int, int, int], str]]
+) -> np.ndarray:
+    """`image` (H, W, 3) uint8 with a dark bar under it, so nothing of the image is covered:
+    per entry a line of its colour, then its text in white; entries wrap to further rows."""
+    w = image.shape[1]
+    scale = _font_scale(image.shape)
+    (_, th), base = cv2.getTextSize("Ag", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    row_h, pad, swatch, lw = th + base + 6, 6, max(12, 3 * th), max(2, round(th / 3))
+    rows: list[list[tuple[int, tuple[int, int, int], str]]] = [[]]
+    x = pad
+    for color, text in entries:
+        width = swatch + 4 + cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+        if rows[-1] and x + width > w:
+            rows.append([])
+            x = pad
+        rows[-1].append((x, color, text))
+        x += width + 2 * pad
+    bar = np.empty((len(rows) * row_h + 4, w, 3), np.uint8)
+    bar[:] = LEGEND_BACKGROUND
+    for r, row in enumerate(rows):
+        y = r * row_h + th + 5  # text baseline
+        for x0, color, text in row:
+            cv2.line(bar, (x0, y - th // 2), (x0 + swatch, y - th // 2), color, lw, cv2.LINE_8)
+            _label(bar, text, (x0 + swatch + 4, y), (255, 255, 255), scale)
+    return np.concatenate([image, bar], axis=0)
 
 
 def draw_poses(
@@ -292,36 +358,59 @@ def draw_poses(
     labels: Sequence[str] | None = None,
     outline: bool = True,
     thickness: int | None = None,
+    init_R: np.ndarray | None = None,
+    init_t: np.ndarray | None = None,
+    tint: float = 0.3,
 ) -> np.ndarray:
-    """The overlay: a copy of `image` (H, W, 3) uint8 RGB with, in this order, the outlines of
-    the predictions rendered at their poses (green), ground-truth boxes (red) and predicted
-    boxes (cyan) on top. pred_*: n predictions (obj_idx into `objects`, R (n, 3, 3), t (n, 3) m);
-    gt_*: the same for ground truth, optional. labels: one text per prediction, drawn above its
-    box. thickness: box line width (default `line_thickness` of the image size)."""
+    """The overlay: a copy of `image` (H, W, 3) uint8 RGB with, bottom to top: the silhouettes
+    of the predictions rendered at their poses tinted green (`tint`: the blend weight),
+    ground-truth boxes (red), PPN's boxes (yellow, thinner), predicted boxes (cyan), the
+    silhouettes' outlines (green, half the box line width, at least 1 px) and the labels (on
+    black).
+
+    The outline goes over the boxes because for a box-shaped object the silhouette's border
+    is the projected box's outer edges: drawn under them, the box lines cover it entirely.
+    pred_*: n predictions (obj_idx into `objects`, R (n, 3, 3), t (n, 3) m); init_R / init_t:
+    the same predictions' poses before refinement (PPN), optional; gt_*: ground truth,
+    optional. labels: one text per prediction, drawn above its box. thickness: box line width
+    (default `line_thickness` of the image size). The legend is `add_legend`'s."""
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"image: expected (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
     out = np.ascontiguousarray(image.copy())
     thickness = line_thickness(out.shape) if thickness is None else thickness
-    font = 0.3 * max(1.0, min(out.shape[:2]) / 240)
+    font = _font_scale(out.shape)
     bmin = np.asarray(objects.meshes.bbox_min)
     bmax = np.asarray(objects.meshes.bbox_max)
     pred_obj_idx = np.asarray(pred_obj_idx, np.int64).reshape(-1)
+    masks = np.zeros((0, *out.shape[:2]), bool)
     if outline and len(pred_obj_idx):
         masks = render_masks(objects, pred_obj_idx, pred_R, pred_t, K, out.shape[:2])
-        for m in masks:
-            draw_outline(out, m, GREEN, 1)
+        inside = masks.any(0)
+        out[inside] = np.round(
+            (1.0 - tint) * out[inside] + tint * np.asarray(GREEN, np.float64)
+        ).astype(np.uint8)
     if gt_obj_idx is not None and len(gt_obj_idx):
         gi = np.asarray(gt_obj_idx, np.int64).reshape(-1)
         uv, valid = project_boxes(K, gt_R, gt_t, bmin[gi], bmax[gi])
         for k in range(len(gi)):
             draw_box(out, uv[k], valid[k], RED, thickness)
+    if init_R is not None and len(pred_obj_idx):
+        uv, valid = project_boxes(K, init_R, init_t, bmin[pred_obj_idx], bmax[pred_obj_idx])
+        for k in range(len(pred_obj_idx)):
+            draw_box(out, uv[k], valid[k], YELLOW, max(1, thickness - 1))
+    boxes = []
     if len(pred_obj_idx):
         uv, valid = project_boxes(K, pred_R, pred_t, bmin[pred_obj_idx], bmax[pred_obj_idx])
-        for k in range(len(pred_obj_idx)):
-            draw_box(out, uv[k], valid[k], CYAN, thickness)
-            if labels is not None and valid[k].any():
-                top = uv[k][valid[k]]
-                _label(out, labels[k], _pt(top[np.argmin(top[:, 1])] - (0, 4)), CYAN, font)
+        boxes = list(zip(uv, valid, strict=True))
+        for uv_k, valid_k in boxes:
+            draw_box(out, uv_k, valid_k, CYAN, thickness)
+    for m in masks:
+        draw_outline(out, m, GREEN, max(1, thickness // 2))
+    for k, (uv_k, valid_k) in enumerate(boxes):
+        if labels is not None and valid_k.any():
+            top = uv_k[valid_k]
+            xy = _pt(top[np.argmin(top[:, 1])] - (0, 4))
+            _label(out, labels[k], xy, CYAN, font, background=LABEL_BACKGROUND)
     return out
 
 
@@ -335,74 +424,36 @@ def predict_image(
     image: np.ndarray,
     K: np.ndarray,
     iterations: int | None = None,
-) -> Any:
+    with_records: bool = False,
+) -> tuple[Any, StepRecord | None]:
     """Run the estimator on one uint8 RGB image (H, W, 3) with K (3, 3); returns the Poses of
-    that image as numpy (R (D, 3, 3), t (D, 3), obj_idx, score, valid (D,), R_iters, t_iters)."""
+    that image as numpy (R (D, 3, 3), t (D, 3), obj_idx, score, valid (D,), R_iters, t_iters)
+    and, with_records, the refinement's StepRecords of its D instances (T, D, ...) as numpy
+    (else None)."""
     iterations = model.cfg.pipeline.iterations if iterations is None else iterations
-    run = jitted_estimator(model, iterations)
-    poses = run(variables, objects, jnp.asarray(K, jnp.float32), np.asarray(image)[None])
-    return jax.tree.map(lambda x: np.asarray(x)[0], jax.device_get(poses))
+    run = jitted_estimator(model, iterations, with_records)
+    out = run(variables, objects, jnp.asarray(K, jnp.float32), np.asarray(image)[None])
+    poses, records = out if with_records else (out, None)
+    poses = jax.tree.map(lambda x: np.asarray(x)[0], jax.device_get(poses))
+    if records is not None:  # one image: its instances are the N = D of the records
+        records = jax.tree.map(np.asarray, jax.device_get(records))
+    return poses, records
 
 
-@functools.cache
-def _jitted_views(model: PoseModel):
-    from renderers import render
+def marn_views(records: StepRecord, d: int) -> dict[str, np.ndarray | None]:
+    """What MARN saw at each iteration of instance d (`predict_image`'s records of one image):
+    render, real (T, s, s, 3) float32 [0, 1]; flow (T, s, s, 2) px or None; attention
+    (T, s, s, N) or None (None: the variant has no such output)."""
 
-    p = model.cfg.pipeline
-    size = p.crop_size
+    def out(x):  # refine_step fills an output the variant lacks with zeros (N, 1, 1, k)
+        x = np.asarray(x[:, d], np.float32)
+        return None if x.shape[1:3] == (1, 1) else x
 
-    @jax.jit
-    def views(marn_variables, objects, image, K, R, t, obj_idx):
-        n = R.shape[0]
-        images = jnp.broadcast_to(image, (n, *image.shape))
-        meshes = objects.meshes
-        real, K_crop, _ = crops.real_crop(
-            images,
-            jnp.broadcast_to(K, (n, 3, 3)),
-            R,
-            t,
-            meshes.bbox_min[obj_idx],
-            meshes.bbox_max[obj_idx],
-            (size, size),
-            p.epsilon_px,
-            p.mask_softness_px,
-        )
-        rendered = render(meshes, obj_idx, R, t, K_crop, height=size, width=size).rgb
-        out = model.marn.apply(marn_variables, rendered, real, train=False)
-        return rendered, real, out.get("flow"), out.get("attention")
-
-    return views
-
-
-def marn_views(
-    model: PoseModel,
-    variables: Any,
-    objects: ObjectSet,
-    image: np.ndarray,
-    K: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    obj_idx: int,
-) -> dict[str, np.ndarray | None]:
-    """What MARN sees at each of n poses of one object (R (n, 3, 3), t (n, 3) m; e.g. the input
-    pose of every iteration, R_iters[:-1]): render, real (n, s, s, 3) float32 [0, 1]; flow
-    (n, s, s, 2) px or None; attention (n, s, s, N) or None. image: (H, W, 3) uint8 RGB."""
-    n = int(np.shape(R)[0])
-    rendered, real, flow, attention = _jitted_views(model)(
-        variables["marn"],
-        objects,
-        jnp.asarray(image, jnp.float32) / 255.0,
-        jnp.asarray(K, jnp.float32),
-        jnp.asarray(R, jnp.float32),
-        jnp.asarray(t, jnp.float32),
-        jnp.full((n,), obj_idx, jnp.int32),
-    )
-    as_np = lambda x: None if x is None else np.asarray(x, np.float32)  # noqa: E731
     return {
-        "render": as_np(rendered),
-        "real": as_np(real),
-        "flow": as_np(flow),
-        "attention": as_np(attention),
+        "render": np.asarray(records.rendered[:, d], np.float32),
+        "real": np.asarray(records.real[:, d], np.float32),
+        "flow": out(records.marn["flow"]),
+        "attention": out(records.marn["attention"]),
     }
 
 
@@ -468,8 +519,8 @@ def compose_strip(
 def _parse(argv: Sequence[str] | None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     p = argparse.ArgumentParser(
         prog="python -m jaxpose.predict",
-        description="Estimate poses in one image and draw them (cyan predictions, red ground "
-        "truth, green rendered outline).",
+        description="Estimate poses in one image and draw them (cyan refined predictions, "
+        "yellow PPN's, red ground truth, green render at the refined pose; a legend under it).",
     )
     p.add_argument("--checkpoint", required=True, help="run folder of jaxpose.train")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
@@ -483,7 +534,7 @@ def _parse(argv: Sequence[str] | None) -> tuple[argparse.ArgumentParser, argpars
     p.add_argument("--out", required=True, help="overlay image to write (PNG)")
     p.add_argument("--strip", default=None, help="also write MARN's crops per iteration here")
     p.add_argument("--json", default=None, help="also write the poses as JSON here")
-    p.add_argument("--no-outline", action="store_true", help="no rendered outlines")
+    p.add_argument("--no-outline", action="store_true", help="no rendered silhouettes")
     args = p.parse_args(argv)
     if args.iterations is not None and args.iterations < 0:
         p.error("--iterations must be >= 0")
@@ -524,8 +575,6 @@ def _inputs(args) -> tuple[np.ndarray | None, np.ndarray | None, GroundTruth | N
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    from jaxpose.train import load_trained
-
     parser, args = _parse(argv)
     try:
         image, K, gt = _inputs(args)
@@ -541,7 +590,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     obj_ids = [int(o) for o in test_ds.obj_ids]
     names = {int(o): test_ds.models_info[o].name for o in obj_ids}
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
-    poses = predict_image(model, variables, objects, image, K, args.iterations)
+    poses, records = predict_image(
+        model, variables, objects, image, K, args.iterations, with_records=args.strip is not None
+    )
     keep = np.flatnonzero(poses.valid)
     labels = [f"{names[obj_ids[poses.obj_idx[d]]]} {poses.score[d]:.2f}" for d in keep]
     gt_args = {}
@@ -555,11 +606,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             gt_R=gt.R[known],
             gt_t=gt.t[known],
         )
+    n_iter = poses.R_iters.shape[1] - 1
+    init = dict(init_R=poses.R_iters[keep, 0], init_t=poses.t_iters[keep, 0]) if n_iter else {}
     overlay = draw_poses(
         image, K, objects, poses.obj_idx[keep], poses.R[keep], poses.t[keep],
-        labels=labels, outline=not args.no_outline, **gt_args,
+        labels=labels, outline=not args.no_outline, **gt_args, **init,
     )  # fmt: skip
-    written = [write_image(args.out, overlay)]
+    entries = legend_entries(len(gt_args.get("gt_obj_idx", ())) > 0, n_iter, not args.no_outline)
+    written = [write_image(args.out, add_legend(overlay, entries))]
     record = {
         "checkpoint": str(args.checkpoint),
         "step": step,
@@ -580,14 +634,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if args.strip is not None:
         strips = []
         for d, label in zip(keep, labels, strict=True):
-            n_iter = poses.R_iters.shape[1] - 1
             if n_iter == 0:
                 break
-            views = marn_views(
-                model, variables, objects, image, K,
-                poses.R_iters[d, :-1], poses.t_iters[d, :-1], int(poses.obj_idx[d]),
-            )  # fmt: skip
-            strips.append(compose_strip(views, title=label))
+            strips.append(compose_strip(marn_views(records, d), title=label))
         if not strips:
             parser.error("--strip: no valid detection with refinement iterations to show")
         width = max(s.shape[1] for s in strips)

@@ -20,18 +20,22 @@ The log also reports L_ref_input, the same loss on MARN's input poses (not train
 L_ref stays above it, the refinement makes poses worse.
 
 Randomness is `fold_in(PRNGKey(seed), step)` and the loader's position is checkpointed, so a
-resumed run repeats exactly the batches and keys of an uninterrupted one.
+resumed run repeats exactly the batches and keys of an uninterrupted one. Ctrl-C / SIGTERM stop
+the loop at the next step boundary (`stop_on_signals`), exit code 130; `--resume` continues.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import hashlib
+import dataclasses
+import functools
 import json
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -40,340 +44,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
-from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxpose import decode, geometry, losses, supervision
-from jaxpose.config import Config, ConfigError, load_config, to_dict
-from jaxpose.data.targets import perturb_pose
-from jaxpose.pipeline import (
-    MAX_DZ_LOG,
-    PPN_INPUT,
-    ObjectSet,
-    PoseModel,
-    prepare_ppn_input,
-    refine,
-    sanitize_pose,
+from jaxpose.checkpoints import (
+    CheckpointIO,
+    TrainState,
+    create_train_state,
+    graft_pretrained,
+    init_key,
+    latest_checkpoint,
+    make_optimizer,
+    params_of,
+    total_steps,
+    with_params,
 )
-from renderers import render
-
-
-@struct.dataclass
-class TrainState:
-    """Everything a step changes: variables (params + batch stats), optimiser state, step."""
-
-    variables: Any
-    opt_state: Any
-    step: jax.Array
-
-
-def params_of(variables: Any) -> dict[str, Any]:
-    return {k: v["params"] for k, v in variables.items()}
-
-
-def with_params(variables: Any, params: dict[str, Any]) -> Any:
-    return {k: {**v, "params": params[k]} for k, v in variables.items()}
-
-
-def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
-    t = cfg.train
-    total = max(total_steps(cfg, steps_per_epoch), 1)
-    warmup = max(min(t.warmup_steps, total - 1), 1)
-    if t.schedule == "cosine":
-        schedule = optax.warmup_cosine_decay_schedule(
-            t.learning_rate / warmup,
-            t.learning_rate,
-            warmup,
-            max(total, warmup + 1),
-            t.learning_rate * 0.01,
-        )
-    else:
-        schedule = optax.join_schedules(
-            [
-                optax.linear_schedule(t.learning_rate / warmup, t.learning_rate, warmup),
-                optax.constant_schedule(t.learning_rate),
-            ],
-            [warmup],
-        )
-    return optax.chain(optax.clip_by_global_norm(t.grad_clip_norm), optax.adam(schedule))
-
-
-def total_steps(cfg: Config, steps_per_epoch: int) -> int:
-    return cfg.train.steps if cfg.train.steps > 0 else cfg.train.epochs * steps_per_epoch
-
-
-def create_train_state(
-    model: PoseModel, optimizer: optax.GradientTransformation, key: jax.Array
-) -> TrainState:
-    variables = model.init(key)
-    return TrainState(
-        variables=variables,
-        opt_state=optimizer.init(params_of(variables)),
-        step=jnp.zeros((), jnp.int32),
-    )
-
-
-def ppn_pose_at_cells(
-    out: dict[str, jax.Array], K_416: jax.Array, t_gt: jax.Array, obj_idx: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """PPN's pose at the cell responsible for each ground-truth instance.
-
-    out: PPN outputs (B, S, S, C, ...); K_416 (B, 3, 3); t_gt (B, O, 3); obj_idx (B, O).
-    The responsible cell holds the projected object centre (`decode.center_to_cell`, the
-    convention of the targets). Returns R (B, O, 3, 3), t (B, O, 3) in the camera of K_416
-    (the input camera).
-    """
-    s = out["conf"].shape[1]
-    c_px, _ = geometry.center_from_translation(t_gt, K_416[:, None])
-    cell_ij, _ = decode.center_to_cell(c_px, s, PPN_INPUT)
-    i, j = cell_ij[..., 0], cell_ij[..., 1]
-    b = jnp.arange(t_gt.shape[0])[:, None]
-    quat = out["quat"][b, i, j, obj_idx].astype(jnp.float32)
-    offset = out["offset"][b, i, j, obj_idx].astype(jnp.float32)
-    t_z = out["t_z_m"][b, i, j, obj_idx].astype(jnp.float32)
-    center = (cell_ij[..., ::-1].astype(jnp.float32) + offset) * (PPN_INPUT / s)
-    R = geometry.quat_to_rotmat(quat)
-    t = geometry.translation_from_center(center, t_z, K_416[:, None])
-    return R, t
-
-
-def training_perturbation(
-    key: jax.Array, R: jax.Array, t: jax.Array, diameter_m: jax.Array, cfg: Config
-) -> tuple[jax.Array, jax.Array]:
-    """Ground-truth poses perturbed as MARN's training inputs are (`train.perturb_*`)."""
-    t_cfg = cfg.train
-    return perturb_pose(
-        key,
-        R,
-        t,
-        diameter_m,
-        rot_range_deg=(t_cfg.perturb_rot_deg_min, t_cfg.perturb_rot_deg_max),
-        trans_range_frac=(0.0, t_cfg.perturb_trans_frac_max),
-    )
-
-
-def ppn_pose_in_range(
-    R: jax.Array,
-    t: jax.Array,
-    R_gt: jax.Array,
-    t_gt: jax.Array,
-    diameter_m: jax.Array,
-    cfg: Config,
-) -> jax.Array:
-    """Whether each pose is within MARN's training perturbation of the ground truth: rotation
-    error <= `train.perturb_rot_deg_max` and translation error <= `perturb_trans_frac_max`
-    diameters. R (..., 3, 3), t (..., 3), diameter (...) -> bool (...). Symmetric objects are
-    judged by plain rotation error too (conservative: a symmetric twin counts as out of range).
-    """
-    t_cfg = cfg.train
-    rot = geometry.rotation_error_deg(jax.lax.stop_gradient(R), R_gt)
-    trans = geometry.translation_error_m(jax.lax.stop_gradient(t), t_gt)
-    return (rot <= t_cfg.perturb_rot_deg_max) & (trans <= t_cfg.perturb_trans_frac_max * diameter_m)
-
-
-def marn_training_inputs(
-    key: jax.Array,
-    R_ppn: jax.Array,
-    t_ppn: jax.Array,
-    R_gt: jax.Array,
-    t_gt: jax.Array,
-    diameter_m: jax.Array,
-    cfg: Config,
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The poses MARN refines in training, per instance (...): perturbed ground truth (no
-    gradient) with probability `train.marn_gt_fraction`, else PPN's pose (gradient into PPN),
-    which `train.marn_ppn_in_range_only` admits only within the perturbation range.
-    R (..., 3, 3), t (..., 3), diameter (...) -> R0, t0, use_gt bool (...)."""
-    k_perturb, k_mix = jax.random.split(key)
-    R_pert, t_pert = training_perturbation(k_perturb, R_gt, t_gt, diameter_m, cfg)
-    use_gt = jax.random.bernoulli(k_mix, cfg.train.marn_gt_fraction, R_gt.shape[:-2])
-    if cfg.train.marn_ppn_in_range_only:
-        use_gt = use_gt | ~ppn_pose_in_range(R_ppn, t_ppn, R_gt, t_gt, diameter_m, cfg)
-    R0 = jnp.where(use_gt[..., None, None], jax.lax.stop_gradient(R_pert), R_ppn)
-    t0 = jnp.where(use_gt[..., None], jax.lax.stop_gradient(t_pert), t_ppn)
-    return R0, t0, use_gt
-
-
-def compute_losses(
-    model: PoseModel,
-    variables: Any,
-    objects: ObjectSet,
-    batch: dict[str, jax.Array],
-    key: jax.Array,
-    lambdas: jax.Array,
-    train: bool = True,
-    orth_scale: jax.Array | float = 1.0,
-) -> tuple[jax.Array, tuple[dict[str, jax.Array], Any]]:
-    """L_total of one batch and its terms; also the variables with updated batch statistics.
-
-    batch: image (B, H, W, 3) [0, 1], K (B, 3, 3), obj_idx (B, O), R (B, O, 3, 3), t (B, O, 3),
-    obj_valid (B, O), conf (B, S, S, C), cell_mask (B, S, S, C). lambdas: (lambda_obj,
-    lambda_noobj) as a traced (2,) array so the schedule does not recompile; orth_scale
-    multiplies kappa (the `loss.orth_warmup_steps` ramp).
-    """
-    cfg = model.cfg
-    lc = cfg.loss
-    images, K = batch["image"], batch["K"]
-    obj_idx, valid = batch["obj_idx"], batch["obj_valid"]
-    R_gt, t_gt = batch["R"], batch["t"]
-    points = objects.meshes.points[obj_idx]  # (B, O, M, 3)
-    symmetric = objects.symmetric[obj_idx]
-    diameter = objects.meshes.diameter[obj_idx]
-
-    image_416, K_416 = prepare_ppn_input(images, K)
-    out, ppn_vars = _apply_train(model.ppn, variables["ppn"], image_416, train)
-    R_ppn, t_ppn = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
-    L_pose = losses.pose_loss_auto(
-        R_ppn, t_ppn, R_gt, t_gt, points, symmetric, mask=valid, chunk_size=lc.sym_chunk
-    )
-    L_conf = losses.conf_loss(
-        out["conf"].astype(jnp.float32),
-        batch["conf"],
-        batch["cell_mask"],
-        lambda_obj=lambdas[0],
-        lambda_noobj=lambdas[1],
-    )
-
-    R0, t0, use_gt = marn_training_inputs(key, R_ppn, t_ppn, R_gt, t_gt, diameter, cfg)
-    R0, t0, ok0 = sanitize_pose(R0, t0, cfg.pipeline.min_t_z_m)
-
-    iters = cfg.train.train_iterations
-    terms = {"pose": L_pose, "conf": L_conf}
-    marn_vars = variables["marn"]
-    if iters > 0:
-        n = obj_idx.size
-        mask = (valid & ok0).reshape(n)
-        # padded object slots stay out of MARN's batch statistics
-        ref = refine(
-            model, marn_vars, objects, images, K, R0, t0, obj_idx, iters, train, instance_mask=mask
-        )
-        marn_vars = ref.marn_variables
-        pts = points.reshape(n, *points.shape[2:])
-        sym = symmetric.reshape(n)
-        R_g, t_g = R_gt.reshape(n, 3, 3), t_gt.reshape(n, 3)
-        # L_ref of every stage's pose: index 0 is MARN's input, 1..T the refined poses
-        per_stage = [
-            losses.ref_loss(
-                ref.R_iters[:, k],
-                ref.t_iters[:, k],
-                R_g,
-                t_g,
-                pts,
-                sym,
-                mask,
-                chunk_size=lc.sym_chunk,
-            )
-            for k in range(iters + 1)
-        ]
-        # deep supervision of the unrolled scan: the refined poses' L_ref, averaged
-        terms["ref"] = jnp.mean(jnp.stack(per_stage[1:]))
-        terms["orth"] = orth_scale * losses.orth_loss(
-            ref.attention, mask=jnp.broadcast_to(mask, (iters, n))
-        )
-        terms |= marn_supervision(model, objects, ref.records, R_g, t_g, obj_idx, sym, mask)
-        diagnostics = {  # not part of L_total
-            # the same loss on MARN's input poses: L_ref below it means the refinement helps
-            "L_ref_input": jax.lax.stop_gradient(per_stage[0]),
-            # share of the valid MARN inputs that are PPN's poses (the rest: perturbed GT)
-            "marn_ppn_share": jnp.sum(~use_gt & valid) / jnp.maximum(jnp.sum(valid), 1),
-            # 1: uniform attention maps, H W: one-hot (what L_orth pulls towards)
-            "attention_peak": supervision.attention_peak(
-                jax.lax.stop_gradient(ref.attention), jnp.broadcast_to(mask, (iters, n))
-            ),
-        }
-    else:
-        diagnostics = {}
-    total, terms = losses.total_loss(
-        terms,
-        alpha=lc.alpha,
-        beta=lc.beta,
-        gamma=lc.gamma,
-        kappa=lc.kappa,
-        update_weight=lc.update_weight,
-        flow_weight=lc.flow_weight,
-    )
-    terms = {f"L_{k}": v for k, v in terms.items()} | diagnostics
-    return total, (terms, {"ppn": ppn_vars, "marn": marn_vars})
-
-
-def marn_supervision(
-    model: PoseModel,
-    objects: ObjectSet,
-    records: Any,
-    R_gt: jax.Array,
-    t_gt: jax.Array,
-    obj_idx: jax.Array,
-    symmetric: jax.Array,
-    mask: jax.Array,
-) -> dict[str, jax.Array]:
-    """L_update of every iteration (always; weighted by `loss.update_weight`) and, when
-    `loss.flow_weight` > 0 and the variant has a flow net, L_flow (`jaxpose.supervision`).
-
-    records: the refinement's StepRecord stacked over T iterations of N instances; R_gt
-    (N, 3, 3), t_gt (N, 3); obj_idx (B, D); symmetric, mask (N,).
-    """
-    p, lc = model.cfg.pipeline, model.cfg.loss
-    T, n = records.scale.shape
-    zoom = p.crop_mode == "zoom"
-    every = lambda x: jnp.broadcast_to(x[None], (T, *x.shape))  # noqa: E731  (N, ...) -> (T, N, ...)
-    target = jax.lax.stop_gradient(
-        supervision.ideal_update(
-            records.R, records.t, every(R_gt), every(t_gt), records.K_crop, zoom
-        )
-    )
-    masks = every(mask) & records.valid
-    out = {
-        "update": supervision.update_loss(
-            records.marn,
-            target,
-            every(symmetric),
-            masks,
-            dc_unit_px=p.dc_scale_px,
-            dz_unit=model.marn.dz_scale,
-            max_dc_px=p.max_dc_px,
-            max_dz=MAX_DZ_LOG if zoom else p.max_dt_z_m,
-        )
-    }
-    if lc.flow_weight > 0 and model.cfg.model.variant >= 2:
-        s = p.crop_size
-        flat = lambda x: x.reshape(T * n, *x.shape[2:])  # noqa: E731
-        gt_render = render(
-            objects.meshes,
-            jnp.tile(obj_idx.reshape(n), T),
-            jnp.tile(R_gt, (T, 1, 1)),
-            jnp.tile(t_gt, (T, 1)),
-            flat(records.K_crop),
-            height=s,
-            width=s,
-            stop_gradient=True,
-        )
-        flow_gt, valid = supervision.true_flow(
-            flat(jax.lax.stop_gradient(records.depth)),
-            flat(jax.lax.stop_gradient(records.K_crop)),
-            flat(jax.lax.stop_gradient(records.R)),
-            flat(jax.lax.stop_gradient(records.t)),
-            jnp.tile(R_gt, (T, 1, 1)),
-            jnp.tile(t_gt, (T, 1)),
-            gt_render.depth,
-        )
-        out["flow"] = supervision.flow_loss(
-            flat(records.marn["flow"]), flow_gt, valid, masks.reshape(T * n)
-        )
-    return out
-
-
-def _apply_train(module, variables, x, train):
-    if train and "batch_stats" in variables:
-        out, upd = module.apply(variables, x, train=True, mutable=["batch_stats"])
-        return out, {**variables, "batch_stats": upd["batch_stats"]}
-    return module.apply(variables, x, train=train), variables
-
-
-def orth_scale(cfg: Config, step: jax.Array) -> jax.Array | float:
-    """The factor of kappa at `step`: a linear ramp over `loss.orth_warmup_steps` (0: none)."""
-    warm = cfg.loss.orth_warmup_steps
-    return jnp.minimum(1.0, step / warm) if warm > 0 else 1.0
+from jaxpose.config import Config, ConfigError, load_config, to_dict
+from jaxpose.data.datasets import build_datasets, make_augment
+from jaxpose.evaluate import evaluate_dataset
+from jaxpose.objective import compute_losses, device_batch, lambdas_for_epoch, orth_scale
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import PoseModel
 
 
 def make_train_step(model: PoseModel, optimizer: optax.GradientTransformation, seed: int):
@@ -440,183 +130,6 @@ def replicate(mesh: Mesh, tree: Any) -> Any:
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
 
 
-BATCH_KEYS = ("image", "K", "obj_idx", "R", "t", "obj_valid", "conf", "cell_mask")
-
-
-def device_batch(batch: dict[str, Any]) -> dict[str, np.ndarray]:
-    """The arrays of a loader batch that the step uses, with the dtypes it expects."""
-    out = {k: np.asarray(batch[k]) for k in BATCH_KEYS}
-    for k in ("image", "K", "R", "t", "conf"):
-        out[k] = out[k].astype(np.float32)
-    out["obj_idx"] = out["obj_idx"].astype(np.int32)
-    out["obj_valid"] = out["obj_valid"].astype(bool)
-    out["cell_mask"] = out["cell_mask"].astype(bool)
-    return out
-
-
-def lambdas_for_epoch(cfg: Config, epoch: int) -> np.ndarray:
-    if epoch >= cfg.loss.lambda_switch_epoch:
-        return np.array([1.0, 1.0], np.float32)
-    return np.array([cfg.loss.lambda_obj, cfg.loss.lambda_noobj], np.float32)
-
-
-CHECKSUMS = "sha256.json"
-
-
-def file_checksums(folder: Path) -> dict[str, str]:
-    """sha256 of every file under `folder` (but the manifest itself), by relative path."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        if p.is_file() and not p.name.startswith(CHECKSUMS):  # the manifest, its temporary
-            with open(p, "rb") as f:
-                out[p.relative_to(folder).as_posix()] = hashlib.file_digest(f, "sha256").hexdigest()
-    return out
-
-
-def write_checksums(folder: Path) -> None:
-    """The manifest of a finished step folder, written atomically (temporary file, rename)."""
-    tmp = folder / f"{CHECKSUMS}.tmp"
-    tmp.write_text(json.dumps(file_checksums(folder), indent=0))
-    os.replace(tmp, folder / CHECKSUMS)
-
-
-def verify_checksums(folder: Path) -> bool:
-    """Check a step folder against its manifest: False when it has none (a checkpoint of an older
-    jaxpose, or a run killed between orbax's commit and the manifest), RuntimeError naming the
-    first files that are missing or differ (orbax itself does not notice a flipped byte inside
-    a compressed chunk)."""
-    manifest = folder / CHECKSUMS
-    if not manifest.is_file():
-        return False
-    try:
-        want = json.loads(manifest.read_text())
-    except (OSError, ValueError) as e:
-        raise RuntimeError(
-            f"cannot restore checkpoint {folder}: corrupt or incomplete files "
-            f"({CHECKSUMS} unreadable: {e})"
-        ) from e
-    have = file_checksums(folder)
-    bad = [f"{k} missing" if k not in have else f"{k} differs" for k in sorted(want)
-           if have.get(k) != want[k]]  # fmt: skip
-    if bad:
-        raise RuntimeError(
-            f"cannot restore checkpoint {folder}: corrupt or incomplete files (sha256 check "
-            f"against {CHECKSUMS}: {len(bad)} of {len(want)} files: {', '.join(bad[:5])}"
-            + (", ..." if len(bad) > 5 else "")
-            + ")"
-        )
-    return True
-
-
-class CheckpointIO:
-    """orbax CheckpointManager: keep N, atomic (written to a temporary folder, then renamed),
-    then a sha256 manifest of the step folder that `restore` checks."""
-
-    def __init__(self, directory: Path, keep: int):
-        opts = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=False
-        )
-        self.manager = ocp.CheckpointManager(directory.resolve(), options=opts)
-
-    def latest_step(self) -> int | None:
-        return self.manager.latest_step()
-
-    def save(self, step: int, state: TrainState, meta: dict[str, Any]) -> None:
-        self.manager.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
-            ),
-            force=True,
-        )
-        self.manager.wait_until_finished()
-        if jax.process_index() == 0:  # one writer of the manifest on a multi-host run
-            write_checksums(Path(self.manager.directory) / str(step))
-
-    def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict[str, Any]]:
-        """The checkpoint of `step` in the structure and shapes of `like` (arrays or
-        ShapeDtypeStructs). Errors name the step folder: FileNotFoundError for a step that is
-        not there (listing those that are), ValueError for a checkpoint of another config
-        (listing every path whose shape or presence differs) or one holding non-finite values,
-        RuntimeError for corrupt or incomplete files (sha256 manifest, then orbax's checks)."""
-        folder = Path(self.manager.directory) / str(step)
-        steps = sorted(self.manager.all_steps())
-        if step not in steps:
-            raise FileNotFoundError(
-                f"no checkpoint step {step} in {self.manager.directory} (steps: {steps or 'none'})"
-            )
-        if not verify_checksums(folder):
-            print(f"note: checkpoint {folder} has no {CHECKSUMS}; restoring it unverified")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        try:
-            stored = ocp.PyTreeCheckpointHandler().metadata(folder / "state").tree
-        except Exception as e:  # orbax raises many types; name the checkpoint and the cause
-            raise RuntimeError(
-                f"cannot restore checkpoint {folder}: corrupt or incomplete files "
-                f"({_short_cause(e)})"
-            ) from e
-        problems = _tree_mismatch(stored, abstract)
-        if problems:  # the optimiser state mirrors the parameters: list kernels, params first
-            shown = [p for p in problems if p.startswith("variables/")] or problems
-            shown.sort(key=lambda p: ("/kernel:" not in p, "/params/" not in p, p))
-            raise ValueError(
-                f"checkpoint {folder} does not match the config (another model width, variant, "
-                f"dtype or object count?); {len(shown)} mismatching paths:\n  "
-                + "\n  ".join(shown[:20])
-                + ("\n  ..." if len(shown) > 20 else "")
-            )
-        try:
-            restored = self.manager.restore(
-                step,
-                args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-                ),
-            )
-        except Exception as e:
-            raise RuntimeError(
-                f"cannot restore checkpoint {folder}: corrupt or incomplete files "
-                f"({_short_cause(e)})"
-            ) from e
-        bad = [
-            _path_str(p)
-            for p, x in jax.tree_util.tree_flatten_with_path(restored.state)[0]
-            if jnp.issubdtype(x.dtype, jnp.floating) and not np.isfinite(np.asarray(x)).all()
-        ]
-        if bad:
-            raise ValueError(f"checkpoint {folder} holds non-finite values at: {', '.join(bad)}")
-        return restored.state, restored.meta
-
-
-def _path_str(path: tuple) -> str:
-    """A pytree key path as `variables/ppn/params/...` (dict keys, attributes, indices)."""
-    names = (getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))) for k in path)
-    return "/".join(str(n) for n in names)
-
-
-def _tree_mismatch(stored: Any, abstract: Any) -> list[str]:
-    """Paths whose presence, shape or dtype differ between checkpoint metadata and a tree."""
-    have = {_path_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(stored)[0]}
-    want = {_path_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(abstract)[0]}
-    out = [f"{k}: config {tuple(v.shape)}, not in the checkpoint" for k, v in want.items()
-           if k not in have]  # fmt: skip
-    out += [f"{k}: checkpoint {tuple(v.shape)}, not in the config" for k, v in have.items()
-            if k not in want]  # fmt: skip
-    for k in want.keys() & have.keys():
-        a, b = have[k], want[k]
-        if tuple(a.shape) != tuple(b.shape) or np.dtype(a.dtype) != np.dtype(b.dtype):
-            out.append(
-                f"{k}: checkpoint {tuple(a.shape)} {np.dtype(a.dtype)}, "
-                f"config {tuple(b.shape)} {np.dtype(b.dtype)}"
-            )
-    return sorted(out)
-
-
-def _short_cause(e: Exception) -> str:
-    """The first line of an orbax / tensorstore error, without its long spec dump."""
-    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-    return text.split(" [tensorstore_spec=")[0][:300]
-
-
 def check_workdir(workdir: Path) -> None:
     """Fail before training if the workdir cannot be written (permissions, full disk)."""
     if workdir.exists() and not workdir.is_dir():
@@ -634,14 +147,22 @@ def check_workdir(workdir: Path) -> None:
 
 
 class Logger:
-    """Scalars to `metrics.jsonl` and TensorBoard event files (tensorboardX)."""
+    """Scalars to `metrics.jsonl` and TensorBoard event files (tensorboardX).
 
-    def __init__(self, workdir: Path):
+    start: the step the run starts from (the restored checkpoint's, 0 for a new run). Rows
+    past it, logged by an earlier run after its last checkpoint, are dropped, and TensorBoard
+    hides its events past it, so that no step appears twice.
+    """
+
+    def __init__(self, workdir: Path, start: int = 0):
         self.path = workdir / "metrics.jsonl"
+        dropped = drop_rows_after(self.path, start)
+        if dropped:
+            print(f"{self.path}: dropped {dropped} rows past step {start}", flush=True)
         try:
             from tensorboardX import SummaryWriter
 
-            self.tb = SummaryWriter(str(workdir / "tensorboard"))
+            self.tb = SummaryWriter(str(workdir / "tensorboard"), purge_step=start + 1)
         except ImportError:  # optional: the JSONL log is the record
             self.tb = None
 
@@ -659,34 +180,27 @@ class Logger:
             self.tb.close()
 
 
-def build_datasets(cfg: Config):
-    """Train and held-out datasets of the config; the synthetic set is generated if missing."""
-    from jaxpose.data import bop
-
-    d = cfg.data
-    root = Path(d.root)
-    if d.dataset == "synthetic":
-        from jaxpose.data import synthetic
-
-        synthetic.ensure_dataset(
-            root,
-            num_scenes=d.synthetic_scenes,
-            images_per_scene=d.synthetic_images_per_scene,
-            num_test_scenes=d.synthetic_test_scenes,
-            max_objects=d.synthetic_max_objects,
-            seed=d.synthetic_seed,
-            height=d.image_height,
-            width=d.image_width,
-        )
-        preset = "synthetic"
-    else:
-        preset = d.dataset
-    if not root.is_dir():
-        raise FileNotFoundError(f"data.root {root} is not a folder (dataset {d.dataset!r})")
-    # instances less than 10% visible get no target and are not scored (BOP convention)
-    train_ds = bop.BopDataset(root, split=d.train_split, preset=preset, min_visib_fract=0.1)
-    test_ds = bop.BopDataset(root, split=d.test_split, preset=preset, min_visib_fract=0.1)
-    return train_ds, test_ds
+def drop_rows_after(path: Path, step: int) -> int:
+    """Rewrite a `metrics.jsonl` without its rows past `step` (and lines cut short by a killed
+    run), atomically (temporary file, rename); returns how many were dropped."""
+    if not path.is_file():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            if int(json.loads(line)["step"]) <= step:
+                kept.append(line + "\n")
+                continue
+        except (ValueError, KeyError, TypeError):
+            pass
+        dropped += 1
+    if dropped:
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)
+    return dropped
 
 
 class SetupError(Exception):
@@ -702,12 +216,98 @@ def _setup_errors():
         raise SetupError(str(e)) from e
 
 
-def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -> dict[str, Any]:
-    """Train per `cfg`, checkpointing and logging under `workdir`; returns the final metrics."""
+class TrainingInterrupted(Exception):
+    """SIGINT or SIGTERM stopped the run at a step boundary; str() is the line the CLI prints.
+
+    thread_running: the first step's compile or an evaluation was abandoned and still runs
+    in its thread; the process must then end with `os._exit` (XLA aborts the process when
+    Python shuts down under a running compile).
+    """
+
+    def __init__(self, step: int, last_checkpoint: int | None, thread_running: bool):
+        then = "--resume" if last_checkpoint is not None else "--resume-or-start"
+        last = "none" if last_checkpoint is None else str(last_checkpoint)
+        super().__init__(
+            f"interrupted at step {step}; last checkpoint step {last}; continue with {then}"
+        )
+        self.step, self.last_checkpoint = step, last_checkpoint
+        self.thread_running = thread_running
+
+
+@dataclasses.dataclass
+class StopRequest:
+    """The signal that asked the loop to stop (None: none yet); read at step boundaries."""
+
+    signum: int | None = None
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: StopRequest):
+    """SIGINT and SIGTERM set `stop.signum` instead of ending the process; the first one also
+    puts back the system default, so that a second one ends it at once. The previous handlers
+    return on exit. Outside the main thread (where Python cannot install handlers) a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    signals = (signal.SIGINT, signal.SIGTERM)
+
+    def handler(signum, frame):
+        stop.signum = signum
+        for s in signals:
+            signal.signal(s, signal.SIG_DFL)
+
+    previous = {s: signal.signal(s, handler) for s in signals}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, signal.SIG_DFL if h is None else h)
+
+
+def unless_stopped(fn, stop: StopRequest):
+    """fn() run in a daemon thread while this one waits, so that a signal is noticed during
+    a long XLA compilation (Python runs its handlers in the main thread only, between
+    bytecodes). Returns fn's result, or None when a stop came first: fn then keeps running in
+    its thread, abandoned."""
+    out: dict[str, Any] = {}
+
+    def target():
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # re-raised in the caller's thread
+            out["error"] = e
+
+    thread = threading.Thread(target=target, name="jaxpose-compile", daemon=True)
+    thread.start()
+    while thread.is_alive():
+        if stop.signum is not None:
+            return None
+        thread.join(0.1)
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def train_and_evaluate(
+    cfg: Config, workdir: str | Path, resume: bool = False, resume_or_start: bool = False
+) -> dict[str, Any]:
+    """Train per `cfg`, checkpointing and logging under `workdir`; returns the final metrics.
+
+    resume: continue from the latest checkpoint; none there is a SetupError unless
+    `resume_or_start`, which then starts a new run. SIGINT / SIGTERM stop the loop at the next
+    step boundary (a checkpoint being written is finished, none is started) and raise
+    TrainingInterrupted; a second signal ends the process at once.
+    """
     from jaxpose.data.loader import Loader
-    from jaxpose.evaluate import evaluate_dataset
 
     workdir = Path(workdir)
+    resume = resume or resume_or_start
+    if resume and not resume_or_start and latest_checkpoint(workdir / "checkpoints") is None:
+        raise SetupError(
+            f"--resume: {workdir} holds no checkpoint (no finished step in "
+            f"{workdir / 'checkpoints'}); check --workdir, or pass --resume-or-start to start "
+            "a new run there"
+        )
     check_workdir(workdir)
     if cfg.train.distributed:
         jax.distributed.initialize()
@@ -744,7 +344,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
             variables, targets = graft_pretrained(state.variables, cfg.train.init_from)
         state = state.replace(variables=variables)
         flow_pretrained = any(t[:2] == ("marn", "flownet") for t in targets)
-    ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
+    ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints, cleanup_tmp=True)
     start = 0
     if resume and ckpt.latest_step() is not None:
         with _setup_errors():
@@ -760,24 +360,38 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
     objects_d = replicate(mesh, objects)
     state = replicate(mesh, state)
     step_fn = jax.jit(make_train_step(model, optimizer, cfg.train.seed), donate_argnums=(0,))
-    logger = Logger(workdir)
-    progress = _progress(cfg, start, n_steps)
+    logger = Logger(workdir, start)
+    progress: Any = _NoProgress()  # the bar opens after the first step, so its ETA skips compile
     last_eval: dict[str, Any] = {}
     window_t, window_n = time.perf_counter(), 0
     step = start
     started = time.perf_counter()
     pending = None  # the previous step's metrics, read after the next step is dispatched
+    stop = StopRequest()
+    abandoned = False  # a compile or evaluation left running in its thread by a stop
+
+    def run_step(state: TrainState, batch: dict[str, np.ndarray], step: int):
+        epoch = step // steps_per_epoch
+        flow_on = np.float32(epoch >= cfg.train.freeze_flow_epochs or not flow_pretrained)
+        return step_fn(
+            state,
+            objects_d,
+            shard_batch(mesh, device_batch(batch)),
+            lambdas_for_epoch(cfg, epoch),
+            flow_on,
+        )
 
     def finish(step: int, metrics: dict[str, jax.Array]) -> None:
         """Host side of a step: NaN policy, logging (reading metrics waits for the step)."""
         nonlocal window_t, window_n
+        window_n += cfg.train.batch_size  # images of the steps finished since the last log
         if not bool(metrics["finite"]):
             msg = f"step {step}: non-finite loss or gradient (L_total={float(metrics['L_total'])})"
             if cfg.train.nan_policy == "stop":
                 raise FloatingPointError(
                     msg + "; parameters left unchanged (train.nan_policy=stop)"
                 )
-            print(
+            progress.write(
                 msg + "; step skipped, parameters unchanged (train.nan_policy=skip)",
                 file=sys.stderr,
             )
@@ -792,126 +406,80 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, resume: bool = False) -
             window_t, window_n = time.perf_counter(), 0
 
     def checkpoint_and_evaluate(step: int, force: bool) -> None:
-        nonlocal last_eval
+        nonlocal last_eval, abandoned
         if force or step % cfg.train.checkpoint_every == 0:
             meta = {"loader": loader.state(), "config": to_dict(cfg)}
             ckpt.save(step, jax.device_get(state), meta)
         if cfg.train.eval_every > 0 and (force or step % cfg.train.eval_every == 0):
             variables = jax.device_get(state.variables)
-            last_eval = evaluate_dataset(
-                model, variables, objects, test_ds, max_images=cfg.data.max_eval_images
+            result = unless_stopped(
+                lambda: evaluate_dataset(
+                    model, variables, objects, test_ds, max_images=cfg.data.max_eval_images
+                ),
+                stop,
             )
+            if result is None:  # stopped during the evaluation (its compile): drop it
+                abandoned = True
+                return
+            last_eval = result
             logger.write(step, last_eval["summary"], prefix="eval")
-            print(last_eval["text"], flush=True)
+            progress.write(last_eval["text"])
 
     it = iter(loader)
-    while step < n_steps:
-        if cfg.train.time_limit_s > 0 and time.perf_counter() - started > cfg.train.time_limit_s:
-            print(f"time limit {cfg.train.time_limit_s:.0f} s reached at step {step}", flush=True)
-            break
+    with stop_on_signals(stop):
         try:
-            batch = next(it)
-        except StopIteration:
-            it = iter(loader)
-            continue
-        epoch = step // steps_per_epoch
-        flow_on = np.float32(epoch >= cfg.train.freeze_flow_epochs or not flow_pretrained)
-        state, metrics = step_fn(
-            state,
-            objects_d,
-            shard_batch(mesh, device_batch(batch)),
-            lambdas_for_epoch(cfg, epoch),
-            flow_on,
-        )
-        step += 1
-        window_n += cfg.train.batch_size
-        if pending is not None:
-            finish(*pending)
-        pending = (step, metrics)
-        progress.update(1)
-        if step < n_steps:
-            checkpoint_and_evaluate(step, force=False)
-    if pending is not None:
-        finish(*pending)
-    if step > start:
-        checkpoint_and_evaluate(step, force=True)
-    progress.close()
-    logger.close()
+            while step < n_steps and stop.signum is None:
+                limit = cfg.train.time_limit_s
+                if limit > 0 and time.perf_counter() - started > limit:
+                    progress.write(f"time limit {limit:.0f} s reached at step {step}")
+                    break
+                try:
+                    batch = next(it)
+                except StopIteration:
+                    it = iter(loader)
+                    continue
+                if step == start:
+                    print("compiling the first train step (later ones reuse it) ...", flush=True)
+                    t0 = time.perf_counter()
+                    out = unless_stopped(functools.partial(run_step, state, batch, step), stop)
+                    if out is None:
+                        abandoned = True
+                        break
+                    state, metrics = out
+                    print(f"compiled in {time.perf_counter() - t0:.0f} s", flush=True)
+                    progress = _progress(cfg, step + 1, n_steps)
+                    window_t = time.perf_counter()
+                else:
+                    state, metrics = run_step(state, batch, step)
+                    progress.update(1)
+                step += 1
+                if pending is not None:
+                    finish(*pending)
+                pending = (step, metrics)
+                if step < n_steps:
+                    checkpoint_and_evaluate(step, force=False)
+            if pending is not None:
+                finish(*pending)
+            progress.close()  # the final tables print below the bar, not on its line
+            if step > start and stop.signum is None:
+                checkpoint_and_evaluate(step, force=True)
+        finally:
+            progress.close()
+            loader.close()
+            logger.close()
+            ckpt.close()
+        if stop.signum is not None:
+            raise TrainingInterrupted(step, ckpt.latest_step(), thread_running=abandoned)
     return {"step": step, "eval": last_eval}
-
-
-def graft_pretrained(variables: Any, paths: str) -> tuple[Any, list[tuple[str, ...]]]:
-    """Replace sub-networks by imported pretrained weights (`python -m jaxpose.convert` outputs).
-
-    paths: comma-separated folders; each one's convert_info.json names its target, e.g.
-    ("marn", "embedding"). Shapes must match the config's nets (the error lists the keys).
-    Returns the variables and the targets replaced.
-    """
-    from jaxpose import convert
-
-    targets = []
-    for path in [p.strip() for p in paths.split(",") if p.strip()]:
-        converted, info = convert.load_variables(path)
-        target = tuple(info["target"])
-        variables = convert.graft(variables, converted, target)
-        targets.append(target)
-        print(f"initialised {'/'.join(target)} from {path}", flush=True)
-    return variables, targets
-
-
-def load_trained(
-    workdir: str | Path, step: int | None = None
-) -> tuple[Config, Any, ObjectSet, Any, int]:
-    """A trained run's (config, variables, objects, test dataset, step) from its workdir.
-
-    Reads `workdir/config.json` and the latest (or given) checkpoint; the objects and the
-    held-out dataset are those of the config. Errors name the folder and what is missing.
-    """
-    from jaxpose.config import from_dict
-
-    workdir = Path(workdir)
-    if not workdir.is_dir():
-        raise FileNotFoundError(f"checkpoint folder {workdir} does not exist")
-    cfg_path = workdir / "config.json"
-    if not cfg_path.is_file():
-        raise FileNotFoundError(f"{cfg_path} missing: {workdir} is not a jaxpose training run")
-    try:
-        cfg = from_dict(json.loads(cfg_path.read_text()))
-    except (json.JSONDecodeError, ConfigError) as e:
-        raise ValueError(f"{cfg_path}: not a valid jaxpose config: {e}") from e
-    if not (workdir / "checkpoints").is_dir():
-        raise FileNotFoundError(f"{workdir / 'checkpoints'} missing: {workdir} holds no checkpoint")
-    ckpt = CheckpointIO(workdir / "checkpoints", cfg.train.keep_checkpoints)
-    step = ckpt.latest_step() if step is None else step
-    if step is None:
-        raise FileNotFoundError(f"{workdir / 'checkpoints'} holds no checkpoint")
-    train_ds, test_ds = build_datasets(cfg)
-    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
-    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
-    steps_per_epoch = 1
-    optimizer = make_optimizer(cfg, steps_per_epoch)
-    like = jax.eval_shape(lambda: create_train_state(model, optimizer, init_key(cfg.train.seed)))
-    state, _ = ckpt.restore(step, like)
-    return cfg, state.variables, objects, test_ds, int(step)
-
-
-def init_key(seed: int) -> jax.Array:
-    """The key of parameter initialisation ("rbg": several times faster to compile on CPU)."""
-    return jax.random.key(seed, impl="rbg")
-
-
-def make_augment(cfg: Config):
-    if not cfg.data.augment:
-        return None
-    from jaxpose.data.augment import Augmenter
-
-    return Augmenter(occlusion_paste=cfg.data.occlusion_paste)
 
 
 class _NoProgress:
     def update(self, n: int) -> None: ...
     def set_postfix(self, values: dict) -> None: ...
     def close(self) -> None: ...
+
+    def write(self, text: str, file=None) -> None:
+        print(text, file=file or sys.stdout, flush=True)
 
 
 def _progress(cfg: Config, start: int, total: int):
@@ -928,12 +496,25 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m jaxpose.train",
         description="Train PPN + MARN jointly. Overrides: section.field=value, e.g. train.steps=5",
+        epilog="Ctrl-C or SIGTERM stops at the next step boundary (a checkpoint being written "
+        "is finished), prints 'interrupted at step N; last checkpoint step M; ...' and exits "
+        "with 130; a second one ends the process at once. Continue with --resume.",
     )
     parser.add_argument(
         "--config", default="configs/synthetic", help="config file (configs/<name>)"
     )
     parser.add_argument("--workdir", default=None, help="run folder (default runs/<config name>)")
-    parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    resume = parser.add_mutually_exclusive_group()
+    resume.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the latest checkpoint of --workdir (an error if it has none)",
+    )
+    resume.add_argument(
+        "--resume-or-start",
+        action="store_true",
+        help="continue from the latest checkpoint, or start a new run if --workdir has none",
+    )
     parser.add_argument("overrides", nargs="*", help="section.field=value")
     args = parser.parse_args(argv)
     try:
@@ -942,9 +523,19 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(str(e))
     workdir = Path(args.workdir or f"runs/{cfg.name}")
     try:
-        result = train_and_evaluate(cfg, workdir, resume=args.resume)
+        result = train_and_evaluate(
+            cfg, workdir, resume=args.resume, resume_or_start=args.resume_or_start
+        )
     except SetupError as e:
         parser.exit(2, f"{parser.prog}: error: {e}\n")
+    except TrainingInterrupted as e:
+        print(e, file=sys.stderr, flush=True)
+        if e.thread_running:  # XLA aborts the process if Python shuts down under a compile
+            sys.stdout.flush()
+            os._exit(130)
+        raise SystemExit(130) from None
+    except KeyboardInterrupt:  # before the loop, which handles signals itself
+        parser.exit(130, "interrupted before the first step\n")
     print(json.dumps({"step": result["step"], **result["eval"].get("summary", {})}, indent=1))
 
 

@@ -33,14 +33,8 @@ from test_evaluate import _random_like, make_tiny_run
 from jaxpose import convert, decode, geometry, predict
 from jaxpose.config import ConfigError, load_config
 from jaxpose.data import bop, synthetic
-from jaxpose.pipeline import (
-    ObjectSet,
-    PoseModel,
-    bounded_update,
-    make_estimator,
-    refine,
-    sanitize_pose,
-)
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import PoseModel, bounded_update, make_estimator, refine, sanitize_pose
 from renderers import load_mesh, render
 
 REPO = Path(__file__).resolve().parent.parent
@@ -208,7 +202,8 @@ def test_bop_missing_or_unreadable_image_and_mask(ds_copy):
     ids = ds.image_ids()
     with pytest.raises(FileNotFoundError, match=r"000001\.png \(or \.jpg\) \(scene 0 image 1\)"):
         ds[ids.index((0, 1))]
-    with pytest.raises(bop.BopFormatError, match=r"000002\.jpg: cannot decode image"):
+    bad = r"000002\.jpg: corrupt.*, cannot decode image \(scene 0 image 2\)"
+    with pytest.raises(bop.BopFormatError, match=bad):
         ds[ids.index((0, 2))]
     with pytest.raises(FileNotFoundError, match=r"000003_000000\.png \(scene 0 image 3\)"):
         ds[ids.index((0, 3))]
@@ -496,6 +491,8 @@ def test_predict_reads_other_image_formats_as_rgb8(tmp_path, write):
         ("model.variant=5", r"model.variant: must be one of \(1, 2, 3, 4\), got 5"),
         ("pipeline.crop_size=100", "pipeline.crop_size must be a multiple of 64, got 100"),
         ("train.batch_size=0", "train.batch_size must be >= 1"),
+        ("model.marn_width=0", r"model.\*_width must be > 0"),
+        ("model.marn_pose_width=-1", r"model.marn_pose_width: >= 0"),
         ("train.steps", "override 'train.steps' is not of the form section.field=value"),
         ("train=3", "train is a section, set one of its fields"),
     ],
@@ -584,7 +581,7 @@ def run_copy(tiny_run, tmp_path):
 
 
 def test_checkpoint_folder_missing_or_incomplete(tmp_path, run_copy):
-    from jaxpose.train import load_trained
+    from jaxpose.checkpoints import load_trained
 
     with pytest.raises(FileNotFoundError, match="checkpoint folder .*no_run does not exist"):
         load_trained(tmp_path / "no_run")
@@ -630,7 +627,7 @@ def test_cli_checkpoint_folder_that_does_not_exist(tmp_path, capsys, cli):
     ],
 )  # fmt: skip
 def test_checkpoint_of_another_config_lists_the_paths(run_copy, field, value, path):
-    from jaxpose.train import load_trained
+    from jaxpose.checkpoints import load_trained
 
     _edit_json(run_copy / "config.json", lambda c: c["model"].update({field: value}))
     with pytest.raises(ValueError, match="does not match the config") as e:
@@ -681,7 +678,7 @@ CORRUPTIONS = {
 
 @pytest.mark.parametrize("corruption", sorted(CORRUPTIONS))
 def test_corrupt_checkpoint_names_the_folder(run_copy, corruption):
-    from jaxpose.train import load_trained
+    from jaxpose.checkpoints import load_trained
 
     CORRUPTIONS[corruption](run_copy)
     folder = run_copy / "checkpoints" / "2"
@@ -692,7 +689,7 @@ def test_corrupt_checkpoint_names_the_folder(run_copy, corruption):
 
 
 def test_checkpoint_manifest_names_the_files_and_is_optional(tiny_run, run_copy, capsys):
-    from jaxpose.train import CHECKSUMS, load_trained
+    from jaxpose.checkpoints import CHECKSUMS, load_trained
 
     folder = run_copy / "checkpoints" / "2"
     manifest = json.loads((folder / CHECKSUMS).read_text())
@@ -713,7 +710,13 @@ def test_checkpoint_manifest_names_the_files_and_is_optional(tiny_run, run_copy,
 
 
 def test_checkpoint_with_non_finite_values(run_copy):
-    from jaxpose.train import CheckpointIO, TrainState, load_trained, make_optimizer, params_of
+    from jaxpose.checkpoints import (
+        CheckpointIO,
+        TrainState,
+        load_trained,
+        make_optimizer,
+        params_of,
+    )
 
     cfg, variables, _, _, _ = load_trained(run_copy)
     variables["ppn"]["params"]["backbone"]["conv0"]["kernel"] = np.full_like(

@@ -2,9 +2,11 @@
 results CSV (write -> read back gives the same poses; bop_toolkit's parsing rules), and the CLI
 on a tiny run folder (one checkpoint and two side by side)."""
 
+import dataclasses
 import functools
 import json
 import math
+import shutil
 from pathlib import Path
 
 import jax
@@ -74,15 +76,11 @@ def make_tiny_run(dataset_root: str) -> Path:
     compiling a training step costs a minute on the 2-core CI machine. Shared by the tests of
     evaluate, predict and plots (memoised per process). tests/test_evaluate.py::
     test_real_training_run (slow) covers a run made by train_and_evaluate."""
+    from jaxpose.checkpoints import CheckpointIO, create_train_state, init_key, make_optimizer
     from jaxpose.config import load_config, to_dict
-    from jaxpose.pipeline import ObjectSet, PoseModel
-    from jaxpose.train import (
-        CheckpointIO,
-        build_datasets,
-        create_train_state,
-        init_key,
-        make_optimizer,
-    )
+    from jaxpose.data.datasets import build_datasets
+    from jaxpose.objects import ObjectSet
+    from jaxpose.pipeline import PoseModel
 
     workdir = Path(dataset_root).parent / "tiny_run"
     workdir.mkdir()
@@ -242,8 +240,14 @@ def test_stage_and_ablation_tables_show_the_numbers():
     assert ppn_row.split()[-3:] == ["3", "50.0", "50.0"]
     assert it_row.split()[-3:] == ["3", "75.0", "75.0"]
     assert "Object (ADD(-S))" in text and "Object (2D-Proj)" in text
+    # b is symmetric: marked b*, and the last line says what the * means
+    assert any(line.startswith("b*") for line in lines)
+    assert lines[-1] == evaluate.SYMMETRIC_NOTE and lines[-1].startswith("* symmetric")
     md = evaluate.render_stages(r["tables"], ("add_s_acc",), markdown=True)
     assert "| PPN" in md and "|:-" in md
+    assert md.endswith("\n\n\\" + evaluate.SYMMETRIC_NOTE)  # apart from the table, \* not a list
+    asym = {s: dataclasses.replace(t, objects=t.objects[:1]) for s, t in r["tables"].items()}
+    assert "symmetric" not in evaluate.render_stages(asym)
 
     from jaxpose.config import Config, override
 
@@ -259,6 +263,7 @@ def test_stage_and_ablation_tables_show_the_numbers():
     assert v1.split()[:5] == ["v1", "1", "-", "yes", "-"]
     assert "multiple (8)" in v4
     assert "ADD(-S)<2cm" in ab and "ADD(-S) AUC" in ab  # ycbv's ablation columns
+    assert ab.splitlines()[-1] == evaluate.SYMMETRIC_NOTE
     # ADD(-S) < 2 cm after iteration 1: a 50, b 100 -> mean 75
     assert v4.split()[-2] == "75.0"
 
@@ -426,7 +431,7 @@ def test_perturbed_gt_init_scores_the_perturbation_then_refinement(tiny_run, cap
     """--init perturbed-gt: stage 0 is the ground truth perturbed as in training (an ADD error
     of at most one diameter plus the 45 deg rotation's chord on every instance); an
     identity-update MARN leaves it unchanged, a random one moves it."""
-    from jaxpose.train import load_trained
+    from jaxpose.checkpoints import load_trained
 
     cfg, variables, objects, test_ds, _ = load_trained(tiny_run)
     model = evaluate.PoseModel(cfg=cfg, num_classes=objects.num_classes)
@@ -453,6 +458,34 @@ def test_perturbed_gt_init_scores_the_perturbation_then_refinement(tiny_run, cap
     assert seen == n_inst > 0 and changed
 
 
+def test_cli_default_folder_per_evaluation(tiny_run, tmp_path, capsys):
+    """Without --out each evaluation writes CHECKPOINT/eval/<init>_it<T>: a perturbed-GT
+    evaluation after the PPN one keeps both, and plots draws both (after the tests above, so
+    the estimators are compiled already)."""
+    from jaxpose import plots
+
+    run_dir = tmp_path / "tiny_run"
+    shutil.copytree(tiny_run, run_dir, ignore=shutil.ignore_patterns("eval"))
+    common = ["--checkpoint", str(run_dir), "--max-images", "2", "--no-progress"]
+    evaluate.main(common)
+    evaluate.main([*common, "--init", "perturbed-gt", "--iterations", "2", "--perturb-seed", "1"])
+    assert "symmetric object" in capsys.readouterr().out  # the synthetic bowl and box
+    found = {p.parent.name for p in (run_dir / "eval").glob("*/results.json")}
+    assert found == {"ppn_it2", "perturbed-gt_it2"}
+    stages = {
+        name: json.loads((run_dir / "eval" / name / "results.json").read_text())["runs"][0][
+            "tables"
+        ].keys()
+        for name in found
+    }
+    assert "PPN" in stages["ppn_it2"] and "perturbed GT" in stages["perturbed-gt_it2"]
+    written = plots.main(["--eval", str(run_dir / "eval"), "--out", str(tmp_path / "plots")])
+    assert sorted(p.name for p in written) == [
+        "accuracy_evaluations.png", "accuracy_perturbed-gt_it2_tiny_run.png",
+        "accuracy_ppn_it2_tiny_run.png",
+    ]  # fmt: skip
+
+
 def test_cli_errors_name_the_folder(tmp_path, capsys):
     missing = tmp_path / "no_such_run"
     with pytest.raises(SystemExit):
@@ -466,6 +499,23 @@ def test_cli_errors_name_the_folder(tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main(["--checkpoint", str(empty), str(empty), "--labels", "a"])
     assert "--labels" in capsys.readouterr().err
+
+
+def test_console_script_is_cli_returning_none(monkeypatch, capsys):
+    """`jaxpose-evaluate` runs `cli` (setuptools' wrapper does sys.exit(cli()): main's list of
+    runs would print and exit 1 after a successful evaluation)."""
+    import inspect
+    import sys
+    import tomllib
+
+    pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    scripts = tomllib.loads(pyproject.read_text())["project"]["scripts"]
+    assert scripts["jaxpose-evaluate"] == "jaxpose.evaluate:cli"
+    assert inspect.signature(evaluate.cli).return_annotation in (None, "None")
+    monkeypatch.setattr(sys, "argv", ["jaxpose-evaluate", "--checkpoint", "/no/such/run"])
+    with pytest.raises(SystemExit) as err:
+        evaluate.cli()
+    assert err.value.code == 2 and "/no/such/run" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -11,7 +11,8 @@ import pytest
 from jaxpose import geometry
 from jaxpose.config import load_config, override
 from jaxpose.data.bop import BopDataset
-from jaxpose.pipeline import ObjectSet, PoseModel, make_estimator, refine
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import PoseModel, make_estimator, refine
 
 
 @pytest.fixture(scope="module")

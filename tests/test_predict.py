@@ -143,7 +143,7 @@ def test_draw_box_skips_corners_behind_the_camera():
 
 @pytest.fixture(scope="module")
 def objects(tiny_dataset_root):
-    from jaxpose.pipeline import ObjectSet
+    from jaxpose.objects import ObjectSet
 
     ds = BopDataset(tiny_dataset_root, split="test")
     return ds, ObjectSet.from_dataset(ds, num_points=200)
@@ -158,23 +158,29 @@ def test_draw_poses_cyan_prediction_red_truth_green_outline(objects):
     o = ds.obj_index(int(s.instances.obj_id[0]))
     R_gt, t_gt = s.instances.R[:1], s.instances.t[:1]
     t_pred = t_gt + np.array([[0.04, 0.01, 0.05]], np.float32)
+    t_ppn = t_gt + np.array([[-0.05, -0.03, 0.1]], np.float32)
     out = predict.draw_poses(
-        image, K4, objs, np.array([o]), R_gt, t_pred, np.array([o]), R_gt, t_gt, labels=["x"]
-    )
+        image, K4, objs, np.array([o]), R_gt, t_pred, np.array([o]), R_gt, t_gt,
+        init_R=R_gt, init_t=t_ppn,
+    )  # fmt: skip
     assert out is not image and not image.any()  # a copy
     info = ds.models_info[int(s.instances.obj_id[0])]
     K64 = K4.astype(np.float64)
     want_pred = _project(K64, R_gt[0], t_pred[0], info.bbox_min_m, info.bbox_max_m)
     want_gt = _project(K64, R_gt[0], t_gt[0], info.bbox_min_m, info.bbox_max_m)
-    n_pred = n_gt = 0
+    want_ppn = _project(K64, R_gt[0], t_ppn[0], info.bbox_min_m, info.bbox_max_m)
+    n_pred = n_gt = n_ppn = 0
+    # bottom to top: GT red, PPN yellow, prediction cyan, then the green outline
     for k in range(8):
         if _inside(out, want_pred[k]):
-            assert _px(out, want_pred[k]) == predict.CYAN, k
-            n_pred += 1
+            assert _px(out, want_pred[k]) in (predict.CYAN, predict.GREEN), k
+            n_pred += _px(out, want_pred[k]) == predict.CYAN
         if _inside(out, want_gt[k]):
-            assert _px(out, want_gt[k]) in (predict.RED, predict.CYAN), k
+            assert _px(out, want_gt[k]) in (predict.RED, predict.YELLOW, predict.CYAN), k
             n_gt += _px(out, want_gt[k]) == predict.RED
-    assert n_pred >= 4 and n_gt >= 4
+        if _inside(out, want_ppn[k]):
+            n_ppn += _px(out, want_ppn[k]) == predict.YELLOW
+    assert n_pred >= 4 and n_gt >= 4 and n_ppn >= 4
     # the outline of the render at the predicted pose: green, inside that projected box
     ys, xs = np.nonzero(np.all(out == predict.GREEN, axis=-1))
     assert len(xs) > 10
@@ -185,6 +191,64 @@ def test_draw_poses_cyan_prediction_red_truth_green_outline(objects):
     assert mask[ys, xs].all()
     eroded = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     assert not eroded[ys, xs].any()
+    # inside the silhouette the (black) image is tinted green, away from any line
+    inner = out[cv2.erode(mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)]
+    tinted = (inner[:, 0] == 0) & (inner[:, 2] == 0) & (np.abs(inner[:, 1] - 0.3 * 255) <= 0.5)
+    assert len(inner) > 20 and tinted.mean() > 0.5
+
+
+def test_outline_of_a_box_shaped_object_shows_over_its_box(objects):
+    """A box's silhouette border is its projected box's outer edges: the outline has to be
+    drawn over the box (at 2 px box lines, drawn under them it was covered pixel for pixel)."""
+    ds, objs = objects
+    box = ds.obj_index(8)  # the built-in box (synthetic preset: "box")
+    K = np.array([[480.0, 0, 256], [0, 480, 192], [0, 0, 1]], np.float32)
+    image = np.full((384, 512, 3), 90, np.uint8)
+    a = 0.5
+    R = np.array([[[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]])
+    R = R @ np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    t = np.array([[0.0, 0.0, 0.4]])
+    assert predict.line_thickness(image.shape) == 2
+    with_outline = predict.draw_poses(image, K, objs, np.array([box]), R, t)
+    without = predict.draw_poses(image, K, objs, np.array([box]), R, t, outline=False)
+    mask = predict.render_masks(objs, np.array([box]), R, t, K, image.shape[:2])[0]
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    border = mask & ~cv2.erode(mask.astype(np.uint8), cross).astype(bool)  # a 4-neighbour off
+    on_border = np.all(with_outline[border] == predict.GREEN, axis=-1)
+    assert border.sum() > 200 and on_border.mean() > 0.95
+    assert not np.all(without == predict.GREEN, axis=-1).any()
+    # the cyan box is still there around it (the outer half of its 2 px lines)
+    assert np.all(with_outline == predict.CYAN, axis=-1).sum() > 0.5 * border.sum()
+    # the old order, outline first and the box over it, leaves (almost) nothing of the outline
+    old = predict.draw_outline(image.copy(), mask)
+    uv, valid = predict.project_boxes(K, R, t, objs.meshes.bbox_min[box][None],
+                                      objs.meshes.bbox_max[box][None])  # fmt: skip
+    predict.draw_box(old, uv[0], valid[0], predict.CYAN, 2)
+    assert np.all(old[border] == predict.GREEN, axis=-1).mean() < 0.05
+
+
+def test_legend_bar_and_labels_on_black():
+    image = np.full((96, 256, 3), 255, np.uint8)
+    entries = predict.legend_entries(ground_truth=True, iterations=2)
+    assert [text for _, text in entries] == [
+        "ground truth", "PPN", "refined (2 it.)", "render at refined pose"
+    ]  # fmt: skip
+    assert [c for c, _ in entries] == [predict.RED, predict.YELLOW, predict.CYAN, predict.GREEN]
+    assert [t for _, t in predict.legend_entries(False, 0, outline=False)] == [
+        "PPN (no refinement)"
+    ]
+    out = predict.add_legend(image, entries)
+    assert out.shape[0] > 96 and out.shape[1:] == image.shape[1:]
+    np.testing.assert_array_equal(out[:96], image)  # the image is not covered
+    bar = out[96:]
+    for color, _ in entries:
+        assert np.all(bar == color, axis=-1).sum() >= 20, color  # each entry's swatch
+    assert (bar.min(-1) > 200).sum() > 30  # white text
+    predict._label(image, "mug 0.93", (10, 40), predict.CYAN, 0.4, background=(0, 0, 0))
+    ys, xs = np.nonzero(np.any(image != 255, axis=-1))
+    patch = image[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1].astype(int)
+    assert (patch.sum(-1) == 0).mean() > 0.5  # the text sits on a black box, not on white
+    assert (np.abs(patch - predict.CYAN).sum(-1) < 60).sum() > 20
 
 
 def test_compose_strip_layout_and_tiles():
@@ -234,20 +298,27 @@ def test_cli_bop_image_overlay_strip_and_json(tiny_run, tiny_dataset_root, tmp_p
     )  # fmt: skip
     assert json.loads(js.read_text()) == json.loads(json.dumps(record))
     assert record["detections"], "conf_threshold 0: the random nets detect something"
-    overlay = predict.read_image(out)
     ds = BopDataset(tiny_dataset_root, split="test")
     s = ds[1]
     assert (s.scene_id, s.im_id) == (0, 1)
+    drawn = predict.read_image(out)
+    h = s.rgb.shape[0]
+    overlay, legend = drawn[:h], drawn[h:]  # the legend bar goes under the image
+    for color in (predict.RED, predict.YELLOW, predict.CYAN, predict.GREEN):
+        assert np.all(legend == color, axis=-1).sum() >= 10, color
     K64 = s.K.astype(np.float64)
-    # prediction boxes are drawn last: cyan exactly at their projected corners
+    # prediction boxes go over the other boxes: cyan exactly at their projected corners, unless
+    # an outline (green) or a label (cyan text on black) is drawn there
     n_pred = 0
     for det in record["detections"]:
         info = ds.models_info[det["obj_id"]]
         uv = _project(K64, det["R"], det["t_m"], info.bbox_min_m, info.bbox_max_m)
         for k in range(8):
             if _inside(overlay, uv[k]):
-                assert _px(overlay, uv[k]) == predict.CYAN
-                n_pred += 1
+                r, g, b = _px(overlay, uv[k])
+                assert (r, g, b) == predict.GREEN or (r == 0 and g == b), (r, g, b)
+                n_pred += (r, g, b) == predict.CYAN
+    assert n_pred >= 4
     # ground truth from the scene's scene_gt.json: red corners (unless a cyan box covers them)
     n_red = 0
     for g in range(len(s.instances)):
@@ -255,7 +326,6 @@ def test_cli_bop_image_overlay_strip_and_json(tiny_run, tiny_dataset_root, tmp_p
         uv = _project(K64, s.instances.R[g], s.instances.t[g], info.bbox_min_m, info.bbox_max_m)
         for k in range(8):
             if _inside(overlay, uv[k]):
-                assert _px(overlay, uv[k]) in (predict.RED, predict.CYAN)
                 n_red += _px(overlay, uv[k]) == predict.RED
     assert n_red >= 4
     strip_im = predict.read_image(strip)
@@ -281,8 +351,9 @@ def test_cli_plain_image_with_camera_and_gt_files(tiny_run, tiny_dataset_root, t
          "--no-outline"]
     )  # fmt: skip
     overlay = predict.read_image(out)
+    assert overlay.shape[0] > 96  # the legend bar
     assert np.all(overlay == predict.RED, axis=-1).sum() > 10
-    assert not np.all(overlay == predict.GREEN, axis=-1).any()  # --no-outline
+    assert not np.all(overlay == predict.GREEN, axis=-1).any()  # --no-outline, nor in the legend
 
 
 def test_cli_errors_name_the_file(tiny_run, tmp_path, capsys):

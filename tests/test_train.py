@@ -18,22 +18,20 @@ import optax
 import pytest
 from conftest import TINY_DATA, TINY_HW
 
+from jaxpose.checkpoints import create_train_state, init_key, make_optimizer, params_of
 from jaxpose.config import load_config, override
 from jaxpose.data.bop import BopDataset
 from jaxpose.data.loader import Loader
-from jaxpose.pipeline import ObjectSet, PoseModel
-from jaxpose.train import (
+from jaxpose.objective import (
     compute_losses,
-    create_train_state,
     device_batch,
-    init_key,
     lambdas_for_epoch,
-    make_optimizer,
-    make_train_step,
     marn_training_inputs,
-    params_of,
     ppn_pose_in_range,
 )
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import PoseModel
+from jaxpose.train import make_train_step
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -346,7 +344,7 @@ def _train_cmd(root, workdir, steps, resume=False):
 
 
 def _final_params(workdir):
-    from jaxpose.train import load_trained
+    from jaxpose.checkpoints import load_trained
 
     _, variables, _, _, step = load_trained(workdir)
     return step, variables

@@ -384,7 +384,7 @@ def _read_image(path: Path, flags: int, where: str, alt: str = "") -> np.ndarray
     elif data.startswith(_PNG_SIGNATURE):
         problem = _png_problem(data)
     if problem is not None:
-        raise BopFormatError(f"{path}: {problem}{where}")
+        raise BopFormatError(f"{path}: {problem}, cannot decode image{where}")
     im = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if im is None:
         raise BopFormatError(f"{path}: cannot decode image{where}")

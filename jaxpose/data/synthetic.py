@@ -132,11 +132,11 @@ def _load_meshes(models_dir: str):
 
 
 def builtin_object_set(num_points: int = 10000, seed: int = 0):
-    """The built-in objects as a `jaxpose.pipeline.ObjectSet` (ids 1..8 -> index 0..7), loaded
+    """The built-in objects as a `jaxpose.objects.ObjectSet` (ids 1..8 -> index 0..7), loaded
     exactly as from a generated dataset (PLY files written to a temporary folder)."""
     import tempfile
 
-    from jaxpose.pipeline import ObjectSet
+    from jaxpose.objects import ObjectSet
 
     class _Models:  # the part of the BopDataset interface ObjectSet.from_dataset reads
         def __init__(self, folder: Path):

@@ -1,6 +1,6 @@
 """Training targets: PPN grid targets (numpy, in the loader) and MARN pose perturbations (jax).
 
-PPN grid convention (shared with `jaxpose/decode.py` and `train.ppn_pose_at_cells`): the
+PPN grid convention (shared with `jaxpose/decode.py` and `objective.ppn_pose_at_cells`): the
 416 x 416 input is split into S x S cells of size 416 / S; cell (row i, col j) covers
 x in [j, j + 1) * 416 / S and y in [i, i + 1) * 416 / S, and the centre it predicts is
 
