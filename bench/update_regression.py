@@ -1,0 +1,266 @@
+"""Can a net read the ideal update from the crops at all? A diagnostic on precomputed crops.
+
+`bench/marn_learnability.py` answers the issue's question (MARN on train.py's objective, fresh
+batches, held-out scenes) but pays for a render and a data step per MARN step. This diagnostic
+takes that cost once: it cuts (render, real crop, ideal update) tuples from `--epochs` passes
+over the training split (augmented, perturbed as in training, zoom or fixed crops as the
+config says) and from the held-out validation scene (4 perturbations per instance, not
+augmented), then trains a net on `supervision.update_loss` alone, with large batches of those
+tuples. It is not the training objective (no L_ref, no flow, a fixed set of perturbations),
+so it says whether and how fast the update can be learned, not whether `train.py` learns it.
+
+    python bench/update_regression.py --net marn --lr 3e-4 --rot-weight 0 --seconds 600
+        [--net cnn] [--trans-only] [--batch 16] [--epochs 6] [section.field=value ...]
+
+`--net cnn` is a plain 5-layer CNN on the stacked crops (an independent reference net);
+`--rot-weight` weights the rotation term of L_update (`loss.update_rot_weight`); `--trans-only`
+perturbs translation only. Prints, per `--eval-every` steps, L_update of the net over that of
+the identity update (1.0: nothing learned) and the centre-shift error over the target's size,
+for training tuples and validation tuples, and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxpose import supervision
+from jaxpose.checkpoints import init_key
+from jaxpose.config import load_config, to_dict
+from jaxpose.data.bop import hold_out_scenes
+from jaxpose.data.datasets import build_datasets, make_augment
+from jaxpose.data.loader import Loader
+from jaxpose.objective import device_batch, training_perturbation
+from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import MAX_DZ_LOG, PoseModel, real_crops
+from renderers import render
+
+
+def apply_module(net, variables, render, real, train: bool):
+    """(outputs, variables with the batch statistics of this call in training mode)."""
+    if not train:
+        return net.apply(variables, render, real, train=False), variables
+    out, updates = net.apply(variables, render, real, train=True, mutable=["batch_stats"])
+    return out, {**variables, **updates}
+
+
+class PlainCNN(nn.Module):
+    """Five 3x3 conv + BatchNorm + ReLU layers on concat(render, real), an FC, zero-initialised
+    outputs in MARN's units (the identity update at init)."""
+
+    width: int = 32
+    dc_scale_px: float = 8.0
+    dz_scale: float = 0.1
+
+    @nn.compact
+    def __call__(self, render, image, train=False, mask=None):
+        x = jnp.concatenate([render, image], axis=-1)
+        for k, ch in enumerate((1, 1, 2, 2, 4)):
+            x = nn.Conv(ch * self.width, (3, 3), strides=(2, 2) if k else (1, 1), padding=1)(x)
+            x = nn.relu(nn.BatchNorm(use_running_average=not train, momentum=0.9)(x))
+        x = nn.relu(nn.Dense(256)(x.reshape(x.shape[0], -1)))
+        y = nn.Dense(7, kernel_init=nn.initializers.zeros)(x)
+        identity = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0]), (x.shape[0], 4))
+        return dict(
+            dq=identity + y[:, :4], dc_px=self.dc_scale_px * y[:, 4:6], dz=self.dz_scale * y[:, 6]
+        )
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/tiny")
+    ap.add_argument("--net", choices=("marn", "cnn"), default="marn")
+    ap.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (constant)")
+    ap.add_argument("--rot-weight", type=float, default=1.0)
+    ap.add_argument("--trans-only", action="store_true")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--epochs", type=int, default=6, help="passes over the training split")
+    ap.add_argument("--steps", type=int, default=100_000)
+    ap.add_argument("--seconds", type=float, default=600.0, help="training time budget")
+    ap.add_argument("--eval-every", type=int, default=100)
+    ap.add_argument("--out", default=None)
+    ap.add_argument("overrides", nargs="*", help="config overrides section.field=value")
+    a = ap.parse_args(argv)
+    extra = ["train.perturb_rot_deg_min=0", "train.perturb_rot_deg_max=0"] if a.trans_only else []
+    cfg = load_config(a.config, ["train.marn_gt_fraction=1.0", *extra, *a.overrides])
+    p = cfg.pipeline
+    zoom = p.crop_mode == "zoom"
+    train_ds, _ = build_datasets(cfg)
+    train_ds, val_ds = hold_out_scenes(train_ds, 1)
+    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    meshes = objects.meshes
+
+    @jax.jit
+    def cut(batch, key):
+        obj_idx, R, t = batch["obj_idx"], batch["R"], batch["t"]
+        n = obj_idx.size
+        R0, t0 = training_perturbation(key, R, t, meshes.diameter[obj_idx], cfg)
+        real, K_crop, ok = real_crops(
+            batch["image"],
+            batch["K"],
+            R0,
+            t0,
+            meshes.bbox_min[obj_idx],
+            meshes.bbox_max[obj_idx],
+            cfg,
+        )
+        rgb = render(
+            meshes,
+            obj_idx.reshape(n),
+            R0.reshape(n, 3, 3),
+            t0.reshape(n, 3),
+            K_crop,
+            height=p.crop_size,
+            width=p.crop_size,
+            stop_gradient=True,
+        ).rgb
+        target = supervision.ideal_update(
+            R0.reshape(n, 3, 3), t0.reshape(n, 3), R.reshape(n, 3, 3), t.reshape(n, 3), K_crop, zoom
+        )
+        valid = ok & batch["obj_valid"].reshape(n)
+        return rgb, real, target, objects.symmetric[obj_idx].reshape(n), valid
+
+    def tuples(ds, passes: int, augment: bool, seed: int) -> dict[str, np.ndarray]:
+        loader = Loader(
+            ds,
+            4,
+            objects.num_classes,
+            cfg.data.max_objects,
+            seed=seed,
+            augment=make_augment(cfg) if augment else None,
+            num_workers=0,
+            drop_last=False,
+        )
+        parts, k = [], 0
+        for _ in range(passes):
+            for b in loader:
+                rgb, real, tgt, sym, valid = jax.device_get(
+                    cut(device_batch(b), jax.random.PRNGKey(1000 * seed + k))
+                )
+                k += 1
+                parts.append({"render": rgb, "real": real, "sym": sym, **tgt, "valid": valid})
+        flat = {key: np.concatenate([q[key] for q in parts]) for key in parts[0]}
+        keep = flat.pop("valid")
+        return {key: v[keep] for key, v in flat.items()}
+
+    t0 = time.perf_counter()
+    train, val = tuples(train_ds, a.epochs, True, 1), tuples(val_ds, 4, False, 2)
+    print(
+        f"{len(train['render'])} training / {len(val['render'])} validation tuples in "
+        f"{time.perf_counter() - t0:.0f} s",
+        flush=True,
+    )
+
+    if a.net == "marn":
+        net = model.marn
+        variables = model.init(init_key(cfg.train.seed))["marn"]
+    else:
+        net = PlainCNN(dc_scale_px=p.dc_scale_px, dz_scale=model.marn.dz_scale)
+        z = jnp.zeros((2, p.crop_size, p.crop_size, 3))
+        variables = net.init(jax.random.PRNGKey(cfg.train.seed), z, z)
+    optimizer = optax.adam(a.lr)
+    opt_state = optimizer.init(variables["params"])
+
+    def loss(out, d, rot_weight):
+        return supervision.update_loss(
+            out,
+            {"dq": d["dq"], "dc_px": d["dc_px"], "dz": d["dz"]},
+            d["sym"],
+            jnp.ones(d["sym"].shape, bool),
+            dc_unit_px=p.dc_scale_px,
+            dz_unit=model.marn.dz_scale,
+            max_dc_px=p.max_dc_px,
+            max_dz=MAX_DZ_LOG if zoom else p.max_dt_z_m,
+            rot_weight=rot_weight,
+        )
+
+    @jax.jit
+    def step(variables, opt_state, d):
+        def f(params):
+            out, new = apply_module(
+                net, {**variables, "params": params}, d["render"], d["real"], train=True
+            )
+            return loss(out, d, a.rot_weight), new
+
+        (value, new), grads = jax.value_and_grad(f, has_aux=True)(variables["params"])
+        updates, opt_state = optimizer.update(grads, opt_state, variables["params"])
+        return (
+            {**new, "params": optax.apply_updates(variables["params"], updates)},
+            opt_state,
+            value,
+        )
+
+    @jax.jit
+    def errors(variables, d):
+        out, _ = apply_module(net, variables, d["render"], d["real"], train=False)
+        identity = {
+            "dq": jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0]), out["dq"].shape),
+            "dc_px": jnp.zeros_like(out["dc_px"]),
+            "dz": jnp.zeros_like(out["dz"]),
+        }
+        dc = jnp.clip(d["dc_px"], -p.max_dc_px, p.max_dc_px)
+        dc_err = jnp.mean(jnp.linalg.norm(out["dc_px"] - dc, axis=-1))
+        return (
+            loss(out, d, 1.0) / loss(identity, d, 1.0),
+            dc_err / jnp.mean(jnp.linalg.norm(dc, axis=-1)),
+        )
+
+    def score(d, n=256):
+        r = errors(variables, {k: v[:n] for k, v in d.items()})
+        return {"update_ratio": float(r[0]), "dc_ratio": float(r[1])}
+
+    out_path = Path(a.out or f"bench/results/update_regression_{a.net}.json")
+    meta = {
+        "args": vars(a),
+        "cfg": to_dict(cfg),
+        "train_tuples": len(train["render"]),
+        "val_tuples": len(val["render"]),
+        "device": jax.devices()[0].device_kind,
+    }
+    rows, window = [], []
+    rng = np.random.default_rng(0)
+    print(f"{'step':>6} {'s':>5} {'loss':>7} | train: L_upd ratio, dc ratio | val: L_upd, dc")
+    t0 = time.perf_counter()
+    for i in range(a.steps + 1):
+        if i % a.eval_every == 0 or time.perf_counter() - t0 > a.seconds:
+            row = {
+                "step": i,
+                "s": time.perf_counter() - t0,
+                "loss": float(np.mean(window)) if window else None,
+                "train": score(train),
+                "val": score(val),
+            }
+            rows.append(row)
+            window = []
+            tr, va = row["train"], row["val"]
+            print(
+                f"{i:>6} {row['s']:>5.0f} {row['loss'] or float('nan'):>7.3f} | "
+                f"{tr['update_ratio']:.3f} {tr['dc_ratio']:.3f} | "
+                f"{va['update_ratio']:.3f} {va['dc_ratio']:.3f}",
+                flush=True,
+            )
+            out_path.parent.mkdir(parents=True, exist_ok=True)
+            out_path.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+            if time.perf_counter() - t0 > a.seconds:
+                break
+        idx = rng.integers(0, len(train["render"]), a.batch)
+        variables, opt_state, value = step(
+            variables, opt_state, {k: v[idx] for k, v in train.items()}
+        )
+        window.append(float(value))
+        if i == 0:  # the budget counts training, not the compile of the first step
+            t0 = time.perf_counter()
+    print(f"wrote {out_path}")
+
+
+if __name__ == "__main__":
+    main()
