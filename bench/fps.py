@@ -32,13 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxpose.config import Config, override
+from jaxpose.data.bop import LINEMOD_K
 from jaxpose.objects import ObjectSet
 from jaxpose.pipeline import PoseModel, detect, estimate_poses
 
 HEIGHT, WIDTH = 480, 640
-K_LINEMOD = np.array(
-    [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]], np.float32
-)
 
 
 def device_name() -> str:
@@ -129,7 +127,7 @@ def run(args) -> list[dict]:
                     continue  # PPN alone does not depend on the number of detections
                 for batch in args.batches:
                     images = jax.random.uniform(key, (batch, HEIGHT, WIDTH, 3), jnp.float32)
-                    K = jnp.broadcast_to(jnp.asarray(K_LINEMOD), (batch, 3, 3))
+                    K = jnp.broadcast_to(jnp.asarray(LINEMOD_K, jnp.float32), (batch, 3, 3))
 
                     def fn(v, o, img, K, iterations=iterations, model=model):
                         if iterations == 0:
@@ -170,11 +168,11 @@ def stage_rows(args, objects, dtype: str) -> list[dict]:
         for batch in args.batches:
             n = batch * detections
             images = jax.random.uniform(key, (batch, HEIGHT, WIDTH, 3), jnp.float32)
-            K = jnp.broadcast_to(jnp.asarray(K_LINEMOD), (batch, 3, 3))
+            K = jnp.broadcast_to(jnp.asarray(LINEMOD_K, jnp.float32), (batch, 3, 3))
             idx = jnp.arange(n, dtype=jnp.int32) % objects.num_classes
             R = jnp.broadcast_to(jnp.eye(3), (n, 3, 3))
             t = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.8]), (n, 3))
-            K_crop = jnp.broadcast_to(jnp.asarray(K_LINEMOD), (n, 3, 3))
+            K_crop = jnp.broadcast_to(jnp.asarray(LINEMOD_K, jnp.float32), (n, 3, 3))
             meshes = objects.meshes
             bmin = meshes.bbox_min[idx].reshape(batch, detections, 3)
             bmax = meshes.bbox_max[idx].reshape(batch, detections, 3)

@@ -58,6 +58,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from jaxpose.data.bop import LINEMOD_K  # noqa: E402
 from jaxpose.models.marn import pose_block_sizes  # noqa: E402
 from tests.torch_reference import (  # noqa: E402
     TorchFlowNetS,
@@ -67,9 +68,6 @@ from tests.torch_reference import (  # noqa: E402
 )
 
 HEIGHT, WIDTH = 480, 640
-K_LINEMOD = np.array(
-    [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]], np.float32
-)
 DARKNET_BN_EPS = 1e-6
 IMAGENET_MEAN_RGB = (0.485, 0.456, 0.406)
 IMAGENET_STD_RGB = (0.229, 0.224, 0.225)
@@ -787,7 +785,12 @@ def run(args, device: torch.device, out_rows: list[dict] | None = None) -> list[
             for batch in args.batches:
                 images = torch.rand(batch, 3, args.height, args.width_px, generator=g)
                 images = images.to(device).contiguous(memory_format=memory_format)
-                K = torch.from_numpy(K_LINEMOD).to(device).expand(batch, 3, 3).contiguous()
+                K = (
+                    torch.from_numpy(LINEMOD_K.astype(np.float32))
+                    .to(device)
+                    .expand(batch, 3, 3)
+                    .contiguous()
+                )
                 render = fixed_render(batch * detections, args.crop, device)
                 render = render.contiguous(memory_format=memory_format)
                 key = (iterations, detections if iterations else 0, batch)

@@ -10,7 +10,6 @@ from scipy.spatial.transform import Rotation
 
 from jaxpose.data import bop, objects
 
-K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 H, W = 48, 64
 
 
@@ -39,7 +38,7 @@ def make_dataset(root, split="train"):
                     visib[0] &= ~full[1]
                 rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
                 depth = np.where(full.any(0), 0.5, 0.0)
-                w.add(im_id, rgb, K_LM, obj_ids, R, t, full, visib, depth)
+                w.add(im_id, rgb, bop.LINEMOD_K, obj_ids, R, t, full, visib, depth)
                 written[(scene_id, im_id)] = dict(rgb=rgb, R=R, t=t, obj_ids=obj_ids, full=full,
                                                   visib=visib)  # fmt: skip
     return written
@@ -62,7 +61,7 @@ def test_round_trip_poses_intrinsics_masks(dataset_dir):
         assert (s.scene_id, s.im_id) == key
         np.testing.assert_array_equal(s.rgb, w["rgb"])
         assert s.K.dtype == np.float32
-        np.testing.assert_allclose(s.K, K_LM, rtol=1e-7)
+        np.testing.assert_allclose(s.K, bop.LINEMOD_K, rtol=1e-7)
         inst = s.instances
         np.testing.assert_array_equal(inst.obj_id, w["obj_ids"])
         np.testing.assert_allclose(inst.R, w["R"], atol=1e-7)

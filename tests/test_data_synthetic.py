@@ -115,8 +115,8 @@ def test_generated_dataset_loads_and_masks_match_the_renderer(tiny):
     batch = renderers.stack_meshes([meshes[o] for o in ds.obj_ids], num_points=16)
     render = jax.jit(lambda o, R, t, K: renderers.render(batch, o, R, t, K, height=60, width=80,
                                                          antialias=False))  # fmt: skip
-    K_expect = synthetic.LINEMOD_K * [[80 / 640], [60 / 480], [1]]
-    K_expect[:2, 2] = (synthetic.LINEMOD_K[:2, 2] + 0.5) * [80 / 640, 60 / 480] - 0.5
+    K_expect = bop.LINEMOD_K * [[80 / 640], [60 / 480], [1]]
+    K_expect[:2, 2] = (bop.LINEMOD_K[:2, 2] + 0.5) * [80 / 640, 60 / 480] - 0.5
     for i in range(len(ds)):
         s = ds[i]
         inst = s.instances

@@ -7,19 +7,17 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxpose import geometry
-from jaxpose.data import targets
-
-K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+from jaxpose.data import bop, targets
 
 
 def _k416():
-    return targets.resize_intrinsics(K_LM, (480, 640))
+    return targets.resize_intrinsics(bop.LINEMOD_K, (480, 640))
 
 
 def test_resize_intrinsics_matches_pixel_mapping():
     K416 = _k416()
     x = np.array([0.05, -0.03, 0.7])
-    uv = (K_LM @ x)[:2] / x[2]
+    uv = (bop.LINEMOD_K @ x)[:2] / x[2]
     uv416 = (K416.astype(np.float64) @ x)[:2] / x[2]
     s = np.array([416 / 640, 416 / 480])
     np.testing.assert_allclose(uv416, (uv + 0.5) * s - 0.5, atol=1e-3)
@@ -146,7 +144,7 @@ def test_relative_pose_targets_invert_the_marn_update():
     rng = np.random.default_rng(0)
     t_src = np.column_stack([rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(0.5, 1.0, n)])
     t_tgt = t_src + rng.uniform(-0.05, 0.05, (n, 3))
-    K = np.tile(K_LM, (n, 1, 1)).astype(np.float32)
+    K = np.tile(bop.LINEMOD_K, (n, 1, 1)).astype(np.float32)
     dq, dc, dz = targets.relative_pose_targets(R_src, t_src, R_tgt, t_tgt, K)
     assert dq.shape == (n, 4) and dc.shape == (n, 2) and dz.shape == (n,)
     assert np.all(np.asarray(dq)[:, 0] >= 0)

@@ -20,6 +20,7 @@ torch = pytest.importorskip("torch")
 from flax import traverse_util  # noqa: E402
 
 from bench import torch_reference as tr  # noqa: E402
+from jaxpose.data import bop  # noqa: E402
 from jaxpose.models.flownet import FlowNetS  # noqa: E402
 from jaxpose.models.marn import MARN  # noqa: E402
 from jaxpose.models.ppn import PPN  # noqa: E402
@@ -129,7 +130,7 @@ def _tiny_pipeline():
     torch.manual_seed(0)
     model = tr.TorchPoseModel(NUM_CLASSES, W, W, crop_size=CROP, ppn_input=PPN_IN).eval()
     images = torch.rand(2, 3, 96, 128)
-    K = torch.from_numpy(tr.K_LINEMOD).expand(2, 3, 3).contiguous()
+    K = torch.from_numpy(bop.LINEMOD_K.astype(np.float32)).expand(2, 3, 3).contiguous()
     return model, images, K
 
 

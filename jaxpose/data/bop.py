@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "LINEMOD_K",
     "PRESETS",
     "BopDataset",
     "BopFormatError",
@@ -94,6 +95,11 @@ PRESETS: dict[str, Preset] = {
                    "train_real", "test"),
     "synthetic": Preset("synthetic", tuple(range(1, 9)), _SYNTH_NAMES, (7, 8), "train", "test"),
 }  # fmt: skip
+
+# LINEMOD's intrinsics (BOP lm camera.json), pixels, for 480 x 640 images.
+LINEMOD_K = np.array(
+    [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]], np.float64
+)
 
 
 # ----------------------------------------------------------------------------- records

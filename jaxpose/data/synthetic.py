@@ -39,7 +39,6 @@ from jaxpose.data import bop, objects
 from jaxpose.data.augment import BackgroundSource
 
 __all__ = [
-    "LINEMOD_K",
     "SyntheticConfig",
     "builtin_object_set",
     "ensure_dataset",
@@ -48,10 +47,6 @@ __all__ = [
     "render_scene",
 ]
 
-# LINEMOD's intrinsics (BOP lm camera.json), for 480 x 640 images.
-LINEMOD_K = np.array(
-    [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]], np.float64
-)
 PRESET = bop.PRESETS["synthetic"]
 MARKER = "jaxpose_synthetic.json"
 FORMAT_VERSION = 1
@@ -92,8 +87,8 @@ class SyntheticConfig:
         from jaxpose.data.targets import resize_intrinsics
 
         if (self.height, self.width) == (480, 640):
-            return LINEMOD_K.astype(np.float32)
-        return resize_intrinsics(LINEMOD_K, (480, 640), (self.height, self.width))
+            return bop.LINEMOD_K.astype(np.float32)
+        return resize_intrinsics(bop.LINEMOD_K, (480, 640), (self.height, self.width))
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
