@@ -28,12 +28,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from jaxpose.decode import PPN_INPUT  # noqa: E402
 from jaxpose.models.darknet import Darknet19Backbone  # noqa: E402
 from jaxpose.models.flownet import FlowNetS  # noqa: E402
 from jaxpose.models.ppn import PPN  # noqa: E402
 from jaxpose.models.resnet import ResNet18Embedding  # noqa: E402
 
-CROP, PPN_IN = 256, 416
+CROP = 256
 
 
 def device_name() -> str:
@@ -55,8 +56,8 @@ def _marn(dtype):
 NETS = {
     "resnet18_embedding": (lambda dt: ResNet18Embedding(dtype=dt), CROP, 1),
     "flownets": (lambda dt: FlowNetS(dtype=dt), CROP, 2),
-    "darknet19_backbone": (lambda dt: Darknet19Backbone(dtype=dt), PPN_IN, 1),
-    "ppn": (lambda dt: PPN(num_classes=13, dtype=dt), PPN_IN, 1),
+    "darknet19_backbone": (lambda dt: Darknet19Backbone(dtype=dt), PPN_INPUT, 1),
+    "ppn": (lambda dt: PPN(num_classes=13, dtype=dt), PPN_INPUT, 1),
     "marn": (_marn, CROP, 2),
 }
 ALIASES = {"resnet": "resnet18_embedding", "flownet": "flownets", "darknet": "darknet19_backbone"}

@@ -59,6 +59,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxpose.data.bop import LINEMOD_K  # noqa: E402
+from jaxpose.decode import PPN_INPUT  # noqa: E402
 from jaxpose.models.marn import pose_block_sizes  # noqa: E402
 from tests.torch_reference import (  # noqa: E402
     TorchFlowNetS,
@@ -423,7 +424,7 @@ class TorchPoseModel(nn.Module):
         ppn_width: float = 1.0,
         marn_width: float = 1.0,
         crop_size: int = 256,
-        ppn_input: int = 416,
+        ppn_input: int = PPN_INPUT,
         depth_prior_m: float = 0.8,
         compute_dtype=torch.float32,
         epsilon_px: float = 10.0,
@@ -958,7 +959,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--num-classes", type=int, default=8)
     parser.add_argument("--height", type=int, default=HEIGHT)
     parser.add_argument("--width-px", type=int, default=WIDTH)
-    parser.add_argument("--ppn-input", type=int, default=416)
+    parser.add_argument("--ppn-input", type=int, default=PPN_INPUT)
     parser.add_argument("--crop", type=int, default=256)
     parser.add_argument("--warmup", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=None)

@@ -32,6 +32,7 @@ from jax.typing import ArrayLike
 from jaxpose.geometry import project_box, quat_normalize, quat_to_rotmat, translation_from_center
 
 __all__ = [
+    "PPN_INPUT",
     "Detections",
     "box_iou",
     "center_to_cell",
@@ -41,7 +42,7 @@ __all__ = [
     "pose_at_cell",
 ]
 
-PPN_IMAGE_SIZE = 416
+PPN_INPUT = 416  # side of the square PPN input (YOLOv2's), pixels; grid S = 416 / 32 = 13
 
 
 @struct.dataclass
@@ -70,7 +71,7 @@ class Detections:
     valid: Array
 
 
-def cell_center_px(offset: ArrayLike, image_size: int = PPN_IMAGE_SIZE) -> Array:
+def cell_center_px(offset: ArrayLike, image_size: int = PPN_INPUT) -> Array:
     """Centres `(B, S, S, C, 2)` (x, y) pixels from offsets `(B, S, S, C, 2)` (x, y) in [0, 1]."""
     offset = jnp.asarray(offset)
     S = offset.shape[-3]
@@ -85,7 +86,7 @@ def cell_center_px(offset: ArrayLike, image_size: int = PPN_IMAGE_SIZE) -> Array
 
 
 def center_to_cell(
-    c_px: ArrayLike, S: int = 13, image_size: int = PPN_IMAGE_SIZE
+    c_px: ArrayLike, S: int = 13, image_size: int = PPN_INPUT
 ) -> tuple[Array, Array]:
     """Inverse of `cell_center_px`: cell (i = row, j = col) `(..., 2)` int32 and offset
     `(..., 2)` (x, y) in [0, 1] of centres c `(..., 2)` pixels; centres outside the image are
@@ -152,7 +153,7 @@ def pose_at_cell(
     cell_ij: Array,
     K_416: Array,
     S: int,
-    image_size: int = PPN_IMAGE_SIZE,
+    image_size: int = PPN_INPUT,
 ) -> tuple[Array, Array, Array]:
     """The pose that PPN's outputs gathered at cells give (the grid convention above).
 
@@ -174,7 +175,7 @@ def decode(
     conf_threshold: float = 0.1,
     nms_iou: float = 0.3,
     max_candidates: int = 256,
-    image_size: int = PPN_IMAGE_SIZE,
+    image_size: int = PPN_INPUT,
 ) -> Detections:
     """Detections from the PPN outputs.
 

@@ -31,12 +31,11 @@ from flax import struct
 
 from jaxpose import crops, decode, geometry
 from jaxpose.config import Config
+from jaxpose.decode import PPN_INPUT
 from jaxpose.models.marn import MARN
 from jaxpose.models.ppn import PPN
 from jaxpose.objects import ObjectSet
 from renderers import render
-
-PPN_INPUT = decode.PPN_IMAGE_SIZE  # YOLOv2 input side 416; grid S = 416 / 32 = 13
 
 
 @struct.dataclass

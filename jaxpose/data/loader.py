@@ -34,7 +34,8 @@ import cv2
 import numpy as np
 
 from jaxpose.data.bop import Sample
-from jaxpose.data.targets import PPN_INPUT_HW, ppn_targets, resize_intrinsics
+from jaxpose.data.targets import ppn_targets, resize_intrinsics
+from jaxpose.decode import PPN_INPUT
 
 __all__ = ["Loader"]
 
@@ -246,8 +247,10 @@ class Loader:
         valid = np.arange(O) < n
         visib = np.zeros(O, np.float32)
         visib[:n] = inst.visib_fract[keep]
-        K_416 = resize_intrinsics(K, (h, w), PPN_INPUT_HW)
-        tg = ppn_targets(obj_idx, R, t, K_416, self.num_classes, self.grid, PPN_INPUT_HW, valid)
+        K_416 = resize_intrinsics(K, (h, w), (PPN_INPUT, PPN_INPUT))
+        tg = ppn_targets(
+            obj_idx, R, t, K_416, self.num_classes, self.grid, (PPN_INPUT, PPN_INPUT), valid
+        )
         return {
             "image": rgb.astype(np.float32) / np.float32(255),
             "K": K,

@@ -25,16 +25,14 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from jaxpose import geometry
+from jaxpose.decode import PPN_INPUT
 
 __all__ = [
-    "PPN_INPUT_HW",
     "perturb_pose",
     "ppn_targets",
     "relative_pose_targets",
     "resize_intrinsics",
 ]
-
-PPN_INPUT_HW = (416, 416)
 
 
 @functools.cache
@@ -61,7 +59,7 @@ def _cpu_fns():
 
 
 def resize_intrinsics(
-    K: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int] = PPN_INPUT_HW
+    K: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int] = (PPN_INPUT, PPN_INPUT)
 ) -> np.ndarray:
     """numpy K (..., 3, 3) float32 of an image resized from in_hw to out_hw (default: the
     416 x 416 PPN input), by `geometry.intrinsics_for_resize` on the host CPU."""
@@ -77,7 +75,7 @@ def ppn_targets(
     K_416: np.ndarray,
     num_classes: int,
     grid: int = 13,
-    image_hw: tuple[int, int] = PPN_INPUT_HW,
+    image_hw: tuple[int, int] = (PPN_INPUT, PPN_INPUT),
     valid: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """PPN targets of one image (see the module docstring for the grid convention).
