@@ -52,12 +52,12 @@ def bench_generator(root: Path, args) -> dict:
     n = cfg.num_scenes * cfg.images_per_scene
 
     # Render + composite alone (no background, blur or files), same poses as the generator.
-    meshes, diam = synthetic._load_meshes(str(root / "ds" / "models"))
+    meshes, diam = synthetic.load_meshes(str(root / "ds" / "models"))
     K = cfg.K
     times = []
     for i in range(n):
         rng = np.random.default_rng([0, 0, 0, i])
-        idx, R, t = synthetic._layout(rng, cfg, diam, K)
+        idx, R, t = synthetic.random_layout(rng, cfg, diam, K)
         t0 = time.perf_counter()
         synthetic.render_scene(meshes, idx, R, t, K, cfg.height, cfg.width, (0, 0, -1), 0.5, 0.5,
                                cfg.max_objects)  # fmt: skip

@@ -43,7 +43,9 @@ __all__ = [
     "builtin_object_set",
     "ensure_dataset",
     "generate",
+    "load_meshes",
     "main",
+    "random_layout",
     "render_scene",
 ]
 
@@ -116,7 +118,9 @@ def _renderer(height: int, width: int):
 
 
 @functools.cache
-def _load_meshes(models_dir: str):
+def load_meshes(models_dir: str):
+    """The built-in objects' meshes from a generated dataset's models/ folder (PLY files, ids
+    1..8 -> index 0..7): a `renderers.MeshBatch` and their diameters (8,) float64 metres."""
     import renderers
 
     objs = objects.builtin_objects()
@@ -157,8 +161,11 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     return q
 
 
-def _layout(rng, cfg: SyntheticConfig, diam: np.ndarray, K: np.ndarray):
-    """Object ids and poses of one image: distinct objects, centres kept apart when possible."""
+def random_layout(rng: np.random.Generator, cfg: SyntheticConfig, diam: np.ndarray, K: np.ndarray):
+    """Object ids and poses of one image: distinct objects, centres kept apart when possible.
+
+    diam (n_obj,) metres, K (3, 3) of the image. Returns obj_idx (n,) int index into diam,
+    R (n, 3, 3), t (n, 3) metres, 1 <= n <= min(cfg.max_objects, n_obj)."""
     n_obj = len(diam)
     n = int(rng.integers(1, min(cfg.max_objects, n_obj) + 1))
     idx = rng.choice(n_obj, n, replace=False)
@@ -218,7 +225,7 @@ def render_scene(
 
 
 def _image(rng, cfg: SyntheticConfig, meshes, diam, K, backgrounds: BackgroundSource):
-    idx, R, t = _layout(rng, cfg, diam, K)
+    idx, R, t = random_layout(rng, cfg, diam, K)
     R, t = zip(*(bop.canonical_pose(R[k], t[k]) for k in range(len(idx))), strict=True)
     R, t = np.stack(R), np.stack(t)  # render exactly the poses the files will hold
     light = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), -rng.uniform(0.5, 2.0)])
@@ -243,7 +250,7 @@ def generate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=False)
     models = objects.write_models(out / "models")
-    meshes, diam = _load_meshes(str(models))
+    meshes, diam = load_meshes(str(models))
     K = cfg.K
     backgrounds = BackgroundSource(cfg.backgrounds)
     jobs = [("train", s, i) for s in range(cfg.num_scenes) for i in range(cfg.images_per_scene)]
