@@ -19,7 +19,7 @@ from jaxpose.models.resnet import (
     ResNet18Embedding,
     ResNet18Encoder,
 )
-from tests import torch_reference as ref
+from reference import pretrained as ref
 
 W = 1 / 16  # torch nets
 W_DARKNET = 1 / 32

@@ -1,4 +1,4 @@
-"""The PyTorch baseline (bench/torch_reference.py) is the architecture of jaxpose's Flax nets.
+"""The PyTorch baseline (reference/pose_model.py) is the architecture of jaxpose's Flax nets.
 
 Tiny widths and inputs: every parameter and batch statistic of the torch build has the name
 and shape of the Flax one (so parameter counts and FLOPs agree), the outputs agree on copied
@@ -9,6 +9,9 @@ torch.compile's tracer without graph breaks, and the benchmark CLI writes its JS
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -19,13 +22,13 @@ torch = pytest.importorskip("torch")
 
 from flax import traverse_util  # noqa: E402
 
-from bench import torch_reference as tr  # noqa: E402
 from jaxpose.data import bop  # noqa: E402
 from jaxpose.models.flownet import FlowNetS  # noqa: E402
 from jaxpose.models.marn import MARN  # noqa: E402
 from jaxpose.models.ppn import PPN  # noqa: E402
 from jaxpose.models.resnet import ResNet18Embedding  # noqa: E402
-from tests.torch_reference import randomize_batch_norm_  # noqa: E402
+from reference import pose_model as tr  # noqa: E402
+from reference.pretrained import randomize_batch_norm_  # noqa: E402
 
 W = 0.125  # tiny nets
 CROP = 64  # MARN needs multiples of 64
@@ -176,14 +179,23 @@ def test_compile_traces_without_graph_breaks():
     assert torch.equal(cls, cls_e) and t.shape == (2, 2, 3)
 
 
+def _bench(args: list[str]) -> None:
+    """bench/torch_reference.py as a user runs it, from the repository root."""
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "bench/torch_reference.py", *args]
+    r = subprocess.run(cmd, cwd=root, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
 def test_cli_writes_json_and_compares(tmp_path):
     out = tmp_path / "torch_cpu.json"
     common = ["--width", str(W), "--crop", str(CROP), "--ppn-input", str(PPN_IN), "--height",
               "96", "--width-px", "128", "--num-classes", "3", "--out", str(out)]  # fmt: skip
-    rows = tr.main(common + ["--modes", "eager", "--iterations", "0", "2", "--detections", "2",
-                             "--dtypes", "float32", "--warmup", "0", "--repeats", "2"])  # fmt: skip
-    assert [(r["case"], r["detections"]) for r in rows] == [("PPN", 0), ("full T=2", 2)]
+    _bench(common + ["--modes", "eager", "--iterations", "0", "2", "--detections", "2",
+                     "--dtypes", "float32", "--warmup", "0", "--repeats", "2"])  # fmt: skip
     data = json.loads(out.read_text())
+    rows = data["rows"]
+    assert [(r["case"], r["detections"]) for r in rows] == [("PPN", 0), ("full T=2", 2)]
     meta = data["meta"]
     assert meta["torch"] == torch.__version__ and meta["device"].startswith("cpu")
     assert "fixed rendered crop" in meta["renderer"]
@@ -194,7 +206,7 @@ def test_cli_writes_json_and_compares(tmp_path):
             data["rows"][1]["ms_per_frame"], mode=None)]}  # fmt: skip
     fps_json = tmp_path / "fps_cpu.json"
     fps_json.write_text(json.dumps(fake))
-    tr.main(common + ["--compare-only", "--compare", str(fps_json)])
+    _bench(common + ["--compare-only", "--compare", str(fps_json)])
     comparison = json.loads(out.read_text())["comparison"]
     assert len(comparison) == 1
     assert comparison[0]["ratio_vs_eager"] == pytest.approx(2.0)

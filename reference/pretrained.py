@@ -20,7 +20,8 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def _ch(channels: int, width: float, multiple: int = 1) -> int:
+def scaled_channels(channels: int, width: float, multiple: int = 1) -> int:
+    """`channels * width` rounded to a multiple of `multiple`, at least `multiple`."""
     return max(multiple, multiple * int(round(channels * width / multiple)))
 
 
@@ -67,7 +68,7 @@ class TorchResNet18(nn.Module):
 
     def __init__(self, width: float = 1.0, num_classes: int = 1000):
         super().__init__()
-        c = [_ch(n, width) for n in (64, 128, 256, 512)]
+        c = [scaled_channels(n, width) for n in (64, 128, 256, 512)]
         self.conv1 = nn.Conv2d(3, c[0], 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(c[0])
         self.relu = nn.ReLU(inplace=True)
@@ -129,7 +130,7 @@ class TorchFlowNetS(nn.Module):
 
     def __init__(self, width: float = 1.0, batch_norm: bool = False):
         super().__init__()
-        c = {n: _ch(n, width) for n in (64, 128, 256, 512, 1024)}
+        c = {n: scaled_channels(n, width) for n in (64, 128, 256, 512, 1024)}
         bn = batch_norm
         self.conv1 = _flow_conv(bn, 6, c[64], 7, 2)
         self.conv2 = _flow_conv(bn, c[64], c[128], 5, 2)
@@ -210,7 +211,11 @@ def yolov2_layers(width: float = 1.0) -> list[dict]:
         if i in convs:
             n, k = convs[i]
             layers.append(
-                {"kind": "conv", "filters": _ch(n, width, 4 if i == 26 else 1), "size": k}
+                {
+                    "kind": "conv",
+                    "filters": scaled_channels(n, width, 4 if i == 26 else 1),
+                    "size": k,
+                }
             )
         elif i in (1, 3, 7, 11, 17):
             layers.append({"kind": "max"})
