@@ -16,8 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -25,16 +25,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxpose.data import bop, synthetic
-from jaxpose.data.augment import Augmenter
-from jaxpose.data.loader import Loader
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-    return getattr(d, "device_kind", d.platform)
+from bench.common import device_name  # noqa: E402
+from jaxpose.data import bop, synthetic  # noqa: E402
+from jaxpose.data.augment import Augmenter  # noqa: E402
+from jaxpose.data.loader import Loader  # noqa: E402
 
 
 def bench_generator(root: Path, args) -> dict:
@@ -114,7 +110,7 @@ def main(argv=None) -> None:
     )
     args = p.parse_args(argv)
 
-    device = device_name()
+    device = device_name("cores")
     tmp = Path(tempfile.mkdtemp(prefix="jaxpose_bench_data_"))
     try:
         gen = bench_generator(tmp, args)

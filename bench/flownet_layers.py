@@ -15,12 +15,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
+import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import time_calls  # noqa: E402
 
 DN = ("NHWC", "HWIO", "NHWC")
 SIZE = 256
@@ -51,13 +55,7 @@ PHASE_TAPS = ((3, 1), (2, 0))
 
 def median_ms(fn, args, repeats: int) -> float:
     """Median wall time of fn(*args) after one warm-up call (JAX results waited for)."""
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
+    return 1e3 * float(np.median(time_calls(fn, args, repeats, warmup=1).wall_s))
 
 
 def deconv_lax(x, k):

@@ -23,29 +23,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import time
+import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from jaxpose.config import Config, override
-from jaxpose.data.bop import LINEMOD_K
-from jaxpose.objects import ObjectSet
-from jaxpose.pipeline import PoseModel, detect, estimate_poses
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import compile_with_flops, device_name, time_calls  # noqa: E402
+from jaxpose.config import Config, override  # noqa: E402
+from jaxpose.data.bop import LINEMOD_K  # noqa: E402
+from jaxpose.objects import ObjectSet  # noqa: E402
+from jaxpose.pipeline import PoseModel, detect, estimate_poses  # noqa: E402
 
 HEIGHT, WIDTH = 480, 640
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return (
-            f"cpu ({platform.processor() or platform.machine()}, {jax.local_device_count()} device)"
-        )
-    return getattr(d, "device_kind", d.platform)
 
 
 def builtin_objects(num_points: int) -> ObjectSet:
@@ -56,31 +48,9 @@ def builtin_objects(num_points: int) -> ObjectSet:
 
 
 def time_case(fn, args, warmup: int, repeats: int) -> dict[str, float]:
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    flops = None
-    try:
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, list | tuple) else cost
-        flops = float(cost.get("flops", 0.0)) or None
-    except Exception:  # cost analysis is best effort on some backends
-        pass
-    for _ in range(warmup):
-        jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t)
-    times = np.asarray(times)
-    return {
-        "compile_s": compile_s,
-        "median_s": float(np.median(times)),
-        "p10_s": float(np.percentile(times, 10)),
-        "p90_s": float(np.percentile(times, 90)),
-        "flops": flops,
-    }
+    compiled, compile_s, flops = compile_with_flops(fn, args)
+    timings = time_calls(compiled, args, repeats, warmup)
+    return {"compile_s": compile_s, **timings.summary(), "flops": flops}
 
 
 def bench_config(args, dtype: str, detections: int) -> Config:

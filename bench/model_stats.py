@@ -17,9 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -28,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.common import compile_with_flops, device_name, time_calls  # noqa: E402
 from jaxpose.decode import PPN_INPUT  # noqa: E402
 from jaxpose.models.darknet import Darknet19Backbone  # noqa: E402
 from jaxpose.models.flownet import FlowNetS  # noqa: E402
@@ -35,15 +34,6 @@ from jaxpose.models.ppn import PPN  # noqa: E402
 from jaxpose.models.resnet import ResNet18Embedding  # noqa: E402
 
 CROP = 256
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return (
-            f"cpu ({platform.processor() or platform.machine()}, {jax.local_device_count()} device)"
-        )
-    return getattr(d, "device_kind", d.platform)
 
 
 def _marn(dtype):
@@ -85,22 +75,8 @@ def stats(name: str, dtype, batch: int, warmup: int, repeats: int) -> dict:
     if name == "marn":
         row["params_by_submodule"] = {k: count(v) for k, v in params.items()}
 
-    t0 = time.perf_counter()
-    compiled = jax.jit(module.apply).lower(variables, *xs).compile()
-    row["compile_s"] = time.perf_counter() - t0
-    try:
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, list | tuple) else cost
-        row["flops"] = float(cost.get("flops", 0.0)) or None
-    except Exception:  # best effort on some backends
-        row["flops"] = None
-    for _ in range(warmup):
-        jax.block_until_ready(compiled(variables, *xs))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(variables, *xs))
-        times.append(time.perf_counter() - t0)
+    compiled, row["compile_s"], row["flops"] = compile_with_flops(module.apply, (variables, *xs))
+    times = time_calls(compiled, (variables, *xs), repeats, warmup).wall_s
     row["forward_ms"] = 1e3 * float(np.median(times))
     row["forward_ms_p10_p90"] = [1e3 * float(np.percentile(times, q)) for q in (10, 90)]
     return row

@@ -17,9 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
-import time
+import sys
 from pathlib import Path
 
 import jax
@@ -28,18 +26,14 @@ import numpy as np
 import trimesh
 import warp as wp
 
-import renderers
-from renderers import antialias as aa_mod
-from renderers import interop
-from renderers import shade as shade_mod
-from renderers.raster import backface_cull_sign, project_vertices, rasterize
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-    return getattr(d, "device_kind", d.platform)
+import renderers  # noqa: E402
+from bench.common import device_name, time_calls  # noqa: E402
+from renderers import antialias as aa_mod  # noqa: E402
+from renderers import interop  # noqa: E402
+from renderers import shade as shade_mod  # noqa: E402
+from renderers.raster import backface_cull_sign, project_vertices, rasterize  # noqa: E402
 
 
 def torus(num_faces: int) -> renderers.Mesh:
@@ -76,21 +70,12 @@ def poses(batch: int, size: int, seed: int = 0):
 
 
 def measure(fn, args, repeats: int) -> dict:
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - t0
-    walls, cpus = [], []
-    for _ in range(repeats):
-        r0 = resource.getrusage(resource.RUSAGE_SELF)
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        walls.append(time.perf_counter() - t0)
-        r1 = resource.getrusage(resource.RUSAGE_SELF)
-        cpus.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
+    compile_s = float(time_calls(fn, args, 1).wall_s[0])  # the first call compiles
+    timings = time_calls(fn, args, repeats)
     return {
         "compile_s": compile_s,
-        "wall_s": float(np.median(walls)),
-        "cpu_s": float(np.median(cpus)),
+        "wall_s": float(np.median(timings.wall_s)),
+        "cpu_s": float(np.median(timings.cpu_s)),
     }
 
 
@@ -220,7 +205,7 @@ def main() -> None:
         for name, m in stages.items():
             print(f"  {name:28s} {m['ms_per_crop']:8.3f}   (cpu {m['cpu_ms_per_crop']:.3f})")
     result = {
-        "device": device_name(),
+        "device": device_name("cores"),
         "backend": backend,
         "jax": jax.__version__,
         "warp": wp.config.version,

@@ -42,7 +42,6 @@ import json
 import os
 import platform
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -51,6 +50,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.common import time_calls  # noqa: E402
 from jaxpose.data.bop import LINEMOD_K  # noqa: E402
 from jaxpose.decode import PPN_INPUT  # noqa: E402
 from reference.pose_model import TorchPoseModel, fixed_render  # noqa: E402
@@ -69,7 +69,7 @@ MODES = {
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
-def device_name(device: torch.device) -> str:
+def torch_device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     model = platform.processor() or platform.machine()
@@ -145,28 +145,16 @@ def count_flops(frame: Callable, args) -> float | None:
 
 
 def time_frame(frame: Callable, args, device, warmup: int, repeats: int) -> dict[str, float]:
-    _sync(device)
-    t0 = time.perf_counter()
-    frame(*args)
-    _sync(device)
-    first = time.perf_counter() - t0
-    for _ in range(warmup):
-        frame(*args)
-    _sync(device)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        frame(*args)
+    def sync(_):
         _sync(device)
-        times.append(time.perf_counter() - t)
-    times = np.asarray(times)
-    median = float(np.median(times))
+
+    _sync(device)
+    first = float(time_calls(frame, args, 1, sync=sync).wall_s[0])
+    summary = time_calls(frame, args, repeats, warmup, sync=sync).summary()
     return {
         "first_call_s": first,
-        "compile_s": max(first - median, 0.0),
-        "median_s": median,
-        "p10_s": float(np.percentile(times, 10)),
-        "p90_s": float(np.percentile(times, 90)),
+        "compile_s": max(first - summary["median_s"], 0.0),
+        **summary,
     }
 
 
@@ -284,7 +272,7 @@ def format_row(r: dict) -> str:
 
 def metadata(args, device: torch.device) -> dict:
     meta = {
-        "device": device_name(device),
+        "device": torch_device_name(device),
         "device_type": device.type,
         "torch": torch.__version__,
         "cuda": torch.version.cuda,
@@ -433,7 +421,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.compare_only:
         rows = json.loads(Path(args.out).read_text())["rows"]
     else:
-        print(f"device: {device_name(device)}, torch {torch.__version__}, "
+        print(f"device: {torch_device_name(device)}, torch {torch.__version__}, "
               f"input {args.height}x{args.width_px}, renderer {RENDERER_NOTE}")  # fmt: skip
         print(f"decode: {DECODE_NOTE}")
         print(HEADER)
