@@ -125,7 +125,8 @@ def run(args) -> list[dict]:
 
 def stage_rows(args, objects, dtype: str) -> list[dict]:
     """Time the stages of one refinement iteration alone: render, real crop, MARN."""
-    from jaxpose.pipeline import _apply, real_crops
+    from jaxpose.models.common import apply_module
+    from jaxpose.pipeline import real_crops
     from renderers import render
 
     rows = []
@@ -156,7 +157,7 @@ def stage_rows(args, objects, dtype: str) -> list[dict]:
                 return real_crops(images, K, Rb, tb, bmin, bmax, cfg)[0]
 
             def f_marn(v, a, b, model=model):
-                return _apply(model.marn, v, a, b, train=False)[0]
+                return apply_module(model.marn, v, a, b, train=False)[0]
 
             cases = {
                 "render": (f_render, (R, t, K_crop)),

@@ -20,6 +20,7 @@ import numpy as np
 from jaxpose import decode, geometry, losses, supervision
 from jaxpose.config import Config
 from jaxpose.data.targets import perturb_pose
+from jaxpose.models.common import apply_module
 from jaxpose.objects import ObjectSet
 from jaxpose.pipeline import (
     MAX_DZ_LOG,
@@ -281,10 +282,7 @@ def marn_supervision(
 
 
 def _apply_train(module, variables, x, train):
-    if train and "batch_stats" in variables:
-        out, upd = module.apply(variables, x, train=True, mutable=["batch_stats"])
-        return out, {**variables, "batch_stats": upd["batch_stats"]}
-    return module.apply(variables, x, train=train), variables
+    return apply_module(module, variables, x, train=train)
 
 
 def orth_scale(cfg: Config, step: jax.Array) -> jax.Array | float:

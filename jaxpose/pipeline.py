@@ -32,6 +32,7 @@ from flax import struct
 from jaxpose import crops, decode, geometry
 from jaxpose.config import Config
 from jaxpose.decode import PPN_INPUT
+from jaxpose.models.common import apply_module
 from jaxpose.models.marn import MARN
 from jaxpose.models.ppn import PPN
 from jaxpose.objects import ObjectSet
@@ -102,14 +103,6 @@ class PoseModel:
         init_ppn = jax.jit(functools.partial(self.ppn.init, train=False))
         init_marn = jax.jit(functools.partial(self.marn.init, train=False))
         return {"ppn": dict(init_ppn(k_ppn, image)), "marn": dict(init_marn(k_marn, crop, crop))}
-
-
-def _apply(module, variables, *args, train: bool, **kwargs):
-    """Apply a module; in training mode also return the updated batch statistics."""
-    if train and "batch_stats" in variables:
-        out, updates = module.apply(variables, *args, train=True, mutable=["batch_stats"], **kwargs)
-        return out, {**variables, "batch_stats": updates["batch_stats"]}
-    return module.apply(variables, *args, train=train, **kwargs), variables
 
 
 def prepare_ppn_input(images: jax.Array, K: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -297,7 +290,7 @@ def refine_step(
         width=size,
         stop_gradient=p.stop_gradient_render,
     )
-    out, marn_variables = _apply(
+    out, marn_variables = apply_module(
         model.marn, marn_variables, image.rgb, real, train=train, mask=instance_mask
     )
     R_new, t_new = bounded_update(

@@ -1,4 +1,5 @@
-"""Shared building blocks of the convolutional nets: channel scaling, padded convs, batch norm.
+"""Shared building blocks of the convolutional nets: channel scaling, padded convs, batch norm,
+and `apply_module`, a net's forward pass with its batch-statistics updates.
 
 Every net in `jaxpose.models` is NHWC, keeps its parameters in float32 and computes in `dtype`
 (float32 by default, bfloat16 as an option). Convolutions use explicit symmetric padding
@@ -17,6 +18,16 @@ import jax.numpy as jnp
 Dtype = Any
 # He-normal (fan_in) init for the ReLU / leaky-ReLU convs (FlowNetPytorch uses kaiming_normal_).
 KAIMING_NORMAL = nn.initializers.kaiming_normal()
+
+
+def apply_module(module: nn.Module, variables: Any, *args, train: bool, **kwargs):
+    """module.apply(variables, *args, train=train, **kwargs) -> (outputs, variables); in
+    training mode a module with batch norm returns its variables with the batch statistics of
+    this call (the `batch_stats` collection replaced), otherwise `variables` unchanged."""
+    if train and "batch_stats" in variables:
+        out, updates = module.apply(variables, *args, train=True, mutable=["batch_stats"], **kwargs)
+        return out, {**variables, "batch_stats": updates["batch_stats"]}
+    return module.apply(variables, *args, train=train, **kwargs), variables
 
 
 def scaled(channels: int, width: float, multiple: int = 1) -> int:
