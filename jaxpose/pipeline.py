@@ -458,11 +458,34 @@ def check_images(images: Any, height: int | None = None, width: int | None = Non
         )
 
 
+def check_intrinsics(K: Any, where: str) -> np.ndarray:
+    """K (3, 3) pixels -> numpy float32 (3, 3), the one check of a camera matrix (the API's
+    `camera`, predict's camera files). Raises a ValueError starting with `where` unless K is
+    numeric, 3 x 3, finite in float32 and a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]
+    with fx, fy > 0 (the zeros and the last row exact: the geometry assumes them)."""
+    try:
+        K = np.asarray(K, np.float32)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: K is not a numeric 3 x 3 matrix ({e})") from None
+    if K.shape != (3, 3):
+        raise ValueError(f"{where}: expected a finite 3 x 3 intrinsics matrix, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError(
+            f"{where}: expected a finite 3 x 3 intrinsics matrix, got non-finite entries "
+            f"{K.tolist()}"
+        )
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or K[1, 0] != 0 or not np.array_equal(K[2], [0, 0, 1]):
+        raise ValueError(
+            f"{where}: not an intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with "
+            f"fx, fy > 0: got {K.tolist()}"
+        )
+    return K
+
+
 def check_camera(camera: Any) -> tuple[np.ndarray, int | None, int | None]:
     """camera: K (3, 3) or {"K", "height", "width"} -> (K float32, height, width).
 
-    Raises a ValueError naming `camera` unless K is a finite pinhole matrix (fx, fy > 0,
-    last row 0 0 1).
+    Raises a ValueError naming `camera` unless K passes `check_intrinsics`.
     """
     if isinstance(camera, dict):
         if "K" not in camera:
@@ -473,18 +496,7 @@ def check_camera(camera: Any) -> tuple[np.ndarray, int | None, int | None]:
             raise ValueError("camera: give both 'height' and 'width', or neither")
     else:
         K, height, width = camera, None, None
-    try:
-        K = np.asarray(K, np.float32)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"camera: K is not a numeric 3 x 3 matrix ({e})") from None
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"camera: expected a finite 3 x 3 intrinsics matrix, got shape {K.shape}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
-        raise ValueError(
-            "camera: not an intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with "
-            f"fx, fy > 0: got {K.tolist()}"
-        )
-    return K, height, width
+    return check_intrinsics(K, "camera"), height, width
 
 
 @functools.cache

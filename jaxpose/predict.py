@@ -42,7 +42,7 @@ import numpy as np
 from jaxpose import geometry
 from jaxpose.checkpoints import load_trained
 from jaxpose.objects import ObjectSet
-from jaxpose.pipeline import PoseModel, StepRecord, jitted_estimator
+from jaxpose.pipeline import PoseModel, StepRecord, check_intrinsics, jitted_estimator
 
 CYAN = (0, 255, 255)  # predicted boxes (after refinement)
 RED = (255, 0, 0)  # ground-truth boxes
@@ -87,8 +87,8 @@ def _read_json(path: Path, what: str) -> Any:
 
 
 def parse_K(value: Any, where: str) -> np.ndarray:
-    """A 3 x 3 or 9-number intrinsics matrix -> float32 (3, 3); checks it is [fx s cx; 0 fy cy;
-    0 0 1] with finite entries and fx, fy > 0."""
+    """A 3 x 3 or 9-number intrinsics matrix -> float32 (3, 3), checked by
+    `pipeline.check_intrinsics` (finite, [fx s cx; 0 fy cy; 0 0 1], fx, fy > 0)."""
     try:
         K = np.asarray(value, np.float64)
     except (TypeError, ValueError):
@@ -97,15 +97,7 @@ def parse_K(value: Any, where: str) -> np.ndarray:
         raise ValueError(
             f"{where}: malformed K, expected 3 x 3 (or 9 numbers), got shape {K.shape}"
         )
-    K = K.reshape(3, 3)
-    if not np.all(np.isfinite(K)):
-        raise ValueError(f"{where}: malformed K, non-finite entries {K.tolist()}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or not np.allclose(K[2], [0, 0, 1]):
-        raise ValueError(
-            f"{where}: malformed K, expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with "
-            f"fx, fy > 0, got {K.tolist()}"
-        )
-    return K.astype(np.float32)
+    return check_intrinsics(K.reshape(3, 3), f"{where}: malformed K")
 
 
 def _pick_image(raw: dict, im_id: int | None, path: Path, what: str) -> Any:

@@ -388,6 +388,7 @@ def test_estimator_rejects_bad_camera(objects, camera, match):
     [
         ({"height": H, "width": W}, "needs a 'K' entry"),
         (np.zeros((3, 3)), "not an intrinsics matrix"),
+        ([[114.5, 0, 64.6], [0.5, 114.7, 48.0], [0, 0, 1]], "not an intrinsics matrix"),
         ({"K": np.eye(3), "height": H}, "both 'height' and 'width'"),
         ({"K": [["a"] * 3] * 3}, "not a numeric"),
     ],
@@ -427,7 +428,7 @@ GOOD_K = [[114.5, 0, 64.6], [0, 114.7, 48.0], [0, 0, 1]]
         (None, "{not json", "camera file .*cam_bad.json: not valid JSON"),
         (None, {"K": [1, 2, 3]}, r"cam_bad.json: malformed K, .*got shape \(3,\)"),
         (None, {"K": [["114.5", "a", "b"]] * 3}, "cam_bad.json: malformed K"),
-        (None, {"K": [[float("nan")] * 3] * 3}, "cam_bad.json: malformed K, non-finite"),
+        (None, {"K": [[float("nan")] * 3] * 3}, "cam_bad.json: malformed K: .*non-finite"),
         (None, {"K": [[-114.5, 0, 64.6], [0, 114.7, 48.0], [0, 0, 1]]}, "malformed K.*fx, fy > 0"),
         (None, {"cam_K": [114.5, 0, 64.6, 0, 114.7, 48.0]}, "cam_bad.json: malformed K"),
         (None, {"f": 114.5}, "cam_bad.json: malformed K, expected a key 'K', 'cam_K'"),
