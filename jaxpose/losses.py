@@ -5,13 +5,12 @@ Every loss takes optional validity masks and averages over the valid entries onl
 valid entry the loss is 0 (finite, zero gradient). Distances use a safe norm, so gradients
 are finite at zero distance (a perfect prediction).
 
-L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth,
-(alpha, beta, gamma, kappa) = (0.1, 0.05, 0.1, 0.01).
+L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth, the paper's
+(alpha, beta, gamma, kappa) = (0.1, 0.05, 0.1, 0.01) kept in `jaxpose.config.LossConfig`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 
 import jax
@@ -20,10 +19,10 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from jaxpose.config import LossConfig
 from jaxpose.geometry import safe_norm, transform_points
 
 __all__ = [
-    "LossWeights",
     "add_distance",
     "adds_distance",
     "conf_loss",
@@ -37,16 +36,6 @@ __all__ = [
 
 # Prediction points per step of the ADD-S nearest-neighbour scan.
 DEFAULT_CHUNK = 512
-
-
-@dataclasses.dataclass(frozen=True)
-class LossWeights:
-    """Weights of L_total (paper: alpha, beta, gamma, kappa = 0.1, 0.05, 0.1, 0.01)."""
-
-    alpha: float = 0.1  # L_pose (PPN)
-    beta: float = 0.05  # L_conf (PPN)
-    gamma: float = 0.1  # L_ref (MARN)
-    kappa: float = 0.01  # L_orth (MARN)
 
 
 def _masked_mean(x: Array, mask: ArrayLike | None, axis=None) -> Array:
@@ -296,22 +285,24 @@ _TERM_WEIGHT = {
 }
 
 
+_PAPER = LossConfig()
+
+
 def total_loss(
     terms: Mapping[str, ArrayLike],
-    alpha: float = 0.1,
-    beta: float = 0.05,
-    gamma: float = 0.1,
-    kappa: float = 0.01,
-    update_weight: float = 0.0,
-    flow_weight: float = 0.0,
+    alpha: float = _PAPER.alpha,
+    beta: float = _PAPER.beta,
+    gamma: float = _PAPER.gamma,
+    kappa: float = _PAPER.kappa,
+    update_weight: float = _PAPER.update_weight,
+    flow_weight: float = _PAPER.flow_weight,
 ) -> tuple[Array, dict[str, Array]]:
     """L_total = alpha L_pose + beta L_conf + gamma L_ref + kappa L_orth
     (+ update_weight L_update + flow_weight L_flow, `jaxpose.supervision`; 0 in the paper).
 
-    terms: any subset of {"pose", "conf", "ref", "orth", "update", "flow"} (scalars); missing
-    terms count 0
-    (e.g. PPN-only training). Returns (total, dict of the unweighted terms plus "total").
-    `total_loss(terms, **dataclasses.asdict(LossWeights()))` uses a LossWeights.
+    The weights default to `LossConfig`'s (the paper's). terms: any subset of {"pose", "conf",
+    "ref", "orth", "update", "flow"} (scalars); missing terms count 0 (e.g. PPN-only training).
+    Returns (total, dict of the unweighted terms plus "total").
     """
     unknown = set(terms) - set(_TERM_WEIGHT)
     if unknown:

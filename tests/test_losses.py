@@ -1,7 +1,5 @@
 """jaxpose.losses against float64 numpy references, finite differences, compiled memory."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +8,7 @@ from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
 from jaxpose import losses as L
+from jaxpose.config import LossConfig
 
 RNG = np.random.default_rng(21)
 
@@ -230,9 +229,11 @@ def test_total_loss_and_weights():
     total, out = L.total_loss(terms)
     np.testing.assert_allclose(total, 0.1 + 0.05 * 2 + 0.1 * 3 + 0.01 * 4, rtol=1e-6)
     assert set(out) == {"pose", "conf", "ref", "orth", "total"}
-    w = L.LossWeights()
+    w = LossConfig()  # the paper's weights, the defaults of total_loss
     assert (w.alpha, w.beta, w.gamma, w.kappa) == (0.1, 0.05, 0.1, 0.01)
-    total2, _ = L.total_loss({"pose": 1.0, "conf": 2.0}, **dataclasses.asdict(w))
+    assert (w.update_weight, w.flow_weight) == (0.0, 0.0)
+    weights = dict(alpha=w.alpha, beta=w.beta, gamma=w.gamma, kappa=w.kappa)
+    total2, _ = L.total_loss({"pose": 1.0, "conf": 2.0}, **weights)
     np.testing.assert_allclose(total2, 0.2, rtol=1e-6)
     with pytest.raises(ValueError, match="unknown"):
         L.total_loss({"pos": 1.0})
