@@ -28,6 +28,7 @@ box corners, not only through the crop position.
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from jaxpose import geometry
 from jaxpose.flow import bilinear_sample, pixel_grid
@@ -162,6 +163,59 @@ def _sample_positions(top_left, scale, crop_h: int, crop_w: int) -> jnp.ndarray:
     return grid / scale[:, None, None, None] + top_left[:, None, None, :]
 
 
+@struct.dataclass
+class Window:
+    """A crop window on a posed object (B crops of h x w pixels).
+
+    coords (B, h, w, 2) float32: image (x, y) of every crop pixel (sample the image there);
+    K_crop (B, 3, 3): the intrinsics that render into the crop; scale (B,) crop pixels per image
+    pixel; uv_corners (B, 8, 2) the projected 3D box corners, image pixels; in_front (B,) bool:
+    every corner and the object origin in front of the camera.
+    """
+
+    coords: jnp.ndarray
+    K_crop: jnp.ndarray
+    scale: jnp.ndarray
+    uv_corners: jnp.ndarray
+    in_front: jnp.ndarray
+
+
+def object_window(
+    K: jnp.ndarray,
+    R: jnp.ndarray,
+    t: jnp.ndarray,
+    bbox_min: jnp.ndarray,
+    bbox_max: jnp.ndarray,
+    crop_hw: tuple[int, int],
+    image_hw: tuple[int, int],
+    zoom: float = 0.0,
+) -> Window:
+    """The window centred on the projected object origin at pose (R, t) (module docstring).
+
+    K (B, 3, 3) of the image (image_hw = (H, W)); R (B, 3, 3), t (B, 3) metres; bbox_min /
+    bbox_max (B, 3) metres, object frame; zoom 0: native resolution, > 0: ``zoom`` x the
+    projected box's larger side. Finite for any pose (see ``Window.in_front``).
+    """
+    crop_h, crop_w = _check_crop_hw(crop_hw)
+    corners = geometry.box_corners(bbox_min, bbox_max)
+    uv, corner_valid = geometry.project_box(K, R, t, corners)
+    center_px, t_z_m = geometry.center_from_translation(t, K)
+    if zoom > 0:
+        scale = zoom_scale(uv, crop_w, zoom, image_hw)
+    else:
+        scale = jnp.ones((K.shape[0],), jnp.float32)
+    top_left = _top_left(center_px, (crop_h, crop_w), scale)
+    K_crop = geometry.intrinsics_for_crop(K, top_left)
+    K_crop = K_crop * jnp.stack([scale, scale, jnp.ones_like(scale)], axis=-1)[..., None]
+    return Window(
+        coords=_sample_positions(top_left, scale, crop_h, crop_w),
+        K_crop=K_crop,
+        scale=scale,
+        uv_corners=uv,
+        in_front=jnp.all(corner_valid, axis=-1) & (t_z_m > 0),
+    )
+
+
 def real_crop(
     image: jnp.ndarray,
     K: jnp.ndarray,
@@ -213,24 +267,15 @@ def real_crop(
         if arr.shape != shape:
             raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
 
-    corners = geometry.box_corners(bbox_min, bbox_max)
-    uv, corner_valid = geometry.project_box(K, R, t, corners)
-    center_px, t_z_m = geometry.center_from_translation(t, K)
-
-    if zoom > 0:
-        scale = zoom_scale(uv, crop_w, zoom, (height, width))
-    else:
-        scale = jnp.ones((b,), jnp.float32)
-    crop, top_left = crop_window(image, center_px, (crop_h, crop_w), scale)
-    box = padded_box(uv, epsilon_px)
-    coords = _sample_positions(top_left, scale, crop_h, crop_w)
-    mask = _mask_at(box, coords[..., 0], coords[..., 1], softness_px)
+    win = object_window(K, R, t, bbox_min, bbox_max, (crop_h, crop_w), (height, width), zoom)
+    crop = bilinear_sample(image, win.coords, padding="zeros")
+    box = padded_box(win.uv_corners, epsilon_px)
+    mask = _mask_at(box, win.coords[..., 0], win.coords[..., 1], softness_px)
     crop = crop * mask[..., None].astype(crop.dtype)
 
     overlaps = (
         (box[:, 2] >= 0) & (box[:, 0] <= width - 1) & (box[:, 3] >= 0) & (box[:, 1] <= height - 1)
     )
-    valid = jnp.all(corner_valid, axis=-1) & (t_z_m > 0) & overlaps
-    K_crop = geometry.intrinsics_for_crop(K, top_left)
-    K_crop = K_crop * jnp.stack([scale, scale, jnp.ones_like(scale)], axis=-1)[..., None]
+    valid = win.in_front & overlaps
+    K_crop = win.K_crop
     return crop, K_crop, valid
