@@ -5,6 +5,7 @@ load; `import jaxpose` alone loads none of them):
 
     estimate = jaxpose.make_estimator(variables, objects, K, cfg)
     poses = estimate(images)
+    fit = jaxpose.fit_pose(objects, obj_idx, R0, t0, K, jaxpose.Observation(image, mask))
 """
 
 from __future__ import annotations
@@ -15,14 +16,27 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from jaxpose.checkpoints import load_trained
     from jaxpose.config import load_config
+    from jaxpose.fit import FitResult, Observation, fit_pose
     from jaxpose.objects import ObjectSet
     from jaxpose.pipeline import PoseModel, make_estimator
 
-__all__ = ["ObjectSet", "PoseModel", "load_config", "load_trained", "make_estimator"]
+__all__ = [
+    "FitResult",
+    "ObjectSet",
+    "Observation",
+    "PoseModel",
+    "fit_pose",
+    "load_config",
+    "load_trained",
+    "make_estimator",
+]
 
 _HOME = {
+    "FitResult": "jaxpose.fit",
     "ObjectSet": "jaxpose.objects",
+    "Observation": "jaxpose.fit",
     "PoseModel": "jaxpose.pipeline",
+    "fit_pose": "jaxpose.fit",
     "load_config": "jaxpose.config",
     "load_trained": "jaxpose.checkpoints",
     "make_estimator": "jaxpose.pipeline",
