@@ -1,6 +1,10 @@
-"""Test-wide JAX settings: catch silent broadcasting and keep runs deterministic on CPU."""
+"""Test-wide JAX settings (catch silent broadcasting, deterministic CPU runs), the tiny dataset,
+run folder and objects the tests share, and the helpers several test files use."""
 
+import json
+import math
 import os
+from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -8,11 +12,13 @@ import jax  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 TINY_HW = (96, 128)  # synthetic test images: small, so pipeline tests stay fast on 2 cores
 # the tiny test dataset, as `synthetic.ensure_dataset` arguments (and as config overrides)
 TINY_DATA = dict(num_scenes=1, images_per_scene=4, num_test_scenes=1, max_objects=2, seed=0)
+REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="session")
@@ -29,6 +35,166 @@ def tiny_dataset_root(tmp_path_factory):
         progress=False,
     )
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_objects(tiny_dataset_root):
+    """The tiny dataset's objects (train split), 50 model points each."""
+    from jaxpose.data.bop import BopDataset
+    from jaxpose.objects import ObjectSet
+
+    return ObjectSet.from_dataset(BopDataset(tiny_dataset_root, split="train"), num_points=50)
+
+
+def dataset_overrides(root) -> list[str]:
+    """Config overrides for the conftest dataset (its generation parameters: nothing
+    regenerates)."""
+    return [
+        f"data.root={root}",
+        f"data.image_height={TINY_HW[0]}",
+        f"data.image_width={TINY_HW[1]}",
+        f"data.synthetic_scenes={TINY_DATA['num_scenes']}",
+        f"data.synthetic_images_per_scene={TINY_DATA['images_per_scene']}",
+        f"data.synthetic_test_scenes={TINY_DATA['num_test_scenes']}",
+        f"data.synthetic_max_objects={TINY_DATA['max_objects']}",
+        f"data.synthetic_seed={TINY_DATA['seed']}",
+    ]
+
+
+def train_overrides(root, steps) -> list[str]:
+    """configs/tiny trained on the conftest dataset for `steps` steps, a checkpoint and a log
+    row every step, no evaluation, no augmentation, no loader threads."""
+    return [
+        *dataset_overrides(root),
+        "data.augment=false",
+        "data.num_workers=0",
+        "loss.num_points=200",
+        f"train.steps={steps}",
+        "train.checkpoint_every=1",
+        "train.log_every=1",
+        "train.eval_every=0",
+        "train.progress=false",
+    ]
+
+
+def run_overrides(root) -> list[str]:
+    """configs/tiny on the conftest dataset as the tiny run folder records it."""
+    return [
+        *dataset_overrides(root),
+        "loss.num_points=200",
+        "pipeline.conf_threshold=0.0",  # random nets: keep detections to draw and score
+        "pipeline.iterations=2",
+        "train.steps=2",
+        "train.progress=false",
+    ]
+
+
+def subprocess_env(**extra) -> dict[str, str]:
+    """The environment of a jaxpose subprocess: this checkout importable, CPU only."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env["JAX_PLATFORMS"] = "cpu"
+    env.update(extra)
+    return env
+
+
+def random_like(abstract, key):
+    """Random variables / zero optimiser state with the checkpoint's structure: LeCun-normal
+    kernels, zero biases, unit BN scales and variances (as flax's init, minus MARN's zero head,
+    so refinement moves)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    rng = np.random.default_rng(key)
+    out = []
+    for path, leaf in leaves:
+        names = [str(getattr(p, "key", getattr(p, "name", p))) for p in path]
+        shape, dtype = leaf.shape, leaf.dtype
+        if "opt_state" in names or not np.issubdtype(dtype, np.floating):
+            out.append(np.zeros(shape, dtype))
+        elif names[-1] in ("var", "scale"):
+            out.append(np.ones(shape, dtype))
+        elif names[-1] == "kernel":
+            fan_in = int(np.prod(shape[:-1]))
+            out.append((rng.normal(size=shape) / math.sqrt(fan_in)).astype(dtype))
+        else:
+            out.append(np.zeros(shape, dtype))
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_dataset_root) -> Path:
+    """A run folder as jaxpose.train leaves it (config.json, orbax checkpoint at step 2), with
+    random weights: writing the checkpoint directly costs seconds where compiling a training
+    step costs a minute on the 2-core CI machine. Shared by the tests of checkpoints, evaluate,
+    predict and plots; tests/test_evaluate.py::test_real_training_run (slow) covers a run made
+    by train_and_evaluate."""
+    from jaxpose.checkpoints import CheckpointIO, create_train_state, init_key, make_optimizer
+    from jaxpose.config import load_config, to_dict
+    from jaxpose.data.datasets import build_datasets
+    from jaxpose.objects import ObjectSet
+    from jaxpose.pipeline import PoseModel
+
+    workdir = Path(tiny_dataset_root).parent / "tiny_run"
+    workdir.mkdir()
+    cfg = load_config("configs/tiny", run_overrides(tiny_dataset_root))
+    (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+    train_ds, _ = build_datasets(cfg)
+    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    optimizer = make_optimizer(cfg, 1)
+    abstract = jax.eval_shape(lambda: create_train_state(model, optimizer, init_key(0)))
+    state = random_like(abstract, 0)
+    state = state.replace(step=np.asarray(2, np.int32))
+    CheckpointIO(workdir / "checkpoints", 3).save(2, state, {"loader": {}, "config": to_dict(cfg)})
+    return workdir
+
+
+def edit_json(path: Path, fn) -> None:
+    """Rewrite a JSON file with fn(data): fn edits data in place or returns the new content."""
+    data = json.loads(path.read_text())
+    out = fn(data)
+    path.write_text(json.dumps(data if out is None else out))
+
+
+def cli_error(capsys, main, argv) -> str:
+    """Run an argparse CLI that must fail; return its one-line `error:` message."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2, e.value.code
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if "error:" in ln]
+    assert lines, err
+    return err[err.index(lines[0]) :]
+
+
+def write_bad_file(path: Path, kind: str) -> Path:
+    """A file that is not what its name says: empty, text, garbage bytes behind a PNG magic,
+    a PNG image, a point cloud, or a folder."""
+    import cv2
+    import trimesh
+
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "text":
+        path.write_text("hello, not a mesh or an image\n")
+    elif kind == "garbage":
+        path.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    elif kind == "png":
+        cv2.imwrite(str(path.with_suffix(".png")), np.zeros((4, 4, 3), np.uint8))
+        path.with_suffix(".png").rename(path)
+    elif kind == "points":
+        trimesh.PointCloud(np.random.default_rng(0).random((10, 3))).export(path)
+    elif kind == "folder":
+        path.mkdir()
+    return path
+
+
+def all_finite(tree) -> bool:
+    """Every numeric leaf of a pytree finite."""
+    return all(
+        bool(np.isfinite(np.asarray(x, np.float64)).all())
+        for x in jax.tree.leaves(tree)
+        if np.issubdtype(np.asarray(x).dtype, np.number)
+    )
 
 
 def pytest_configure(config):

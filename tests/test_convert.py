@@ -1,13 +1,17 @@
 """Importers: reference nets (torch, numpy darknet) with random weights, saved in the real file
 formats, converted, and compared forward (max relative error < 1e-4, float32)."""
 
+import ast
 import json
+import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
+from conftest import cli_error
 from flax import traverse_util
 
 from jaxpose import convert
@@ -21,6 +25,7 @@ from jaxpose.models.resnet import (
 )
 from reference import pretrained as ref
 
+REPO = Path(__file__).resolve().parent.parent
 W = 1 / 16  # torch nets
 W_DARKNET = 1 / 32
 
@@ -238,3 +243,153 @@ def test_cli_writes_orbax_checkpoint(tmp_path):
     assert grafted["marn"]["params"]["x"] == 1
     with pytest.raises(convert.ConversionError, match="marn/(params|batch_stats)/embedding"):
         convert.graft(model, variables, ("marn", "embedding"))
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_convert_cli_errors_are_one_line(tmp_path, capsys):
+    (tmp_path / "short.weights").write_bytes(b"abc")
+    rng = np.random.default_rng(0)
+    header = np.array([0, 2, 0], "<i4").tobytes() + np.zeros(1, "<i8").tobytes()
+    (tmp_path / "odd.weights").write_bytes(header + rng.random(100).astype("<f4").tobytes())
+    (tmp_path / "taken" / "variables").mkdir(parents=True)
+    for argv, needle in [
+        (["resnet18", "nothere.pth", "o1"], "checkpoint file not found: nothere.pth"),
+        (["darknet", "nothere.weights", "o2"], "darknet weights file not found: nothere.weights"),
+        (["darknet", str(tmp_path / "short.weights"), "o3"], "short.weights: 3 bytes is too short"),
+        (["darknet", str(tmp_path / "odd.weights"), "o4", "--width", "0.0625"],
+         "odd.weights: 100 floats after the header match no layout"),
+    ]:  # fmt: skip
+        err = cli_error(capsys, convert.main, argv)
+        assert needle in err.splitlines()[0], err
+    assert not any((tmp_path / o).exists() for o in ("o1", "o2", "o3", "o4"))
+    with pytest.raises(FileExistsError, match="taken/variables exists"):  # checked first
+        convert.main(["darknet", "x.weights", str(tmp_path / "taken")])
+
+
+class _Sentinel:
+    """Unpickling this creates a file: proof of code execution."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+@pytest.mark.parametrize("payload", ["code", "not-a-tensor", "garbage"])
+def test_torch_import_rejects_unsafe_or_broken_files(tmp_path, payload):
+    torch = pytest.importorskip("torch")
+    path = tmp_path / f"{payload}.pth"
+    sentinel = tmp_path / "pwned"
+    if payload == "code":
+        torch.save({"conv1.weight": torch.zeros(1), "x": _Sentinel(sentinel)}, path)
+        match = "not a readable torch checkpoint"
+    elif payload == "not-a-tensor":
+        torch.save({"conv1.weight": 3}, path)
+        match = "state_dict entry 'conv1.weight' is not a tensor"
+    else:
+        path.write_bytes(b"PK\x03\x04 garbage")
+        match = "not a readable torch checkpoint"
+    with pytest.raises(convert.ConversionError, match=f"{payload}.pth: {match}"):
+        convert.load_torch_checkpoint(path)
+    assert not sentinel.exists()  # weights_only: nothing was executed
+
+
+def test_convert_output_folder_errors(tmp_path):
+    out = tmp_path / "conv"
+    convert.save_variables(out, {"params": {"w": jnp.arange(3.0)}}, {"target": ["marn", "x"]})
+    with pytest.raises(FileExistsError, match="conv/variables exists"):
+        convert.save_variables(out, {"params": {"w": jnp.arange(3.0)}}, {})
+    with pytest.raises(FileNotFoundError, match="nothere: not a jaxpose.convert output"):
+        convert.load_variables(tmp_path / "nothere")
+    broken = Path(shutil.copytree(out, tmp_path / "broken"))
+    (broken / "variables" / "_METADATA").write_text("{garbage")
+    with pytest.raises(convert.ConversionError, match="broken/variables: cannot read the variab"):
+        convert.load_variables(broken)
+    (out / "convert_info.json").write_text("{oops")
+    with pytest.raises(convert.ConversionError, match="conv/convert_info.json: not valid JSON"):
+        convert.load_variables(out)
+
+
+def test_graft_lists_the_mismatching_keys():
+    model = {"marn": {"params": {"embedding": {"conv": {"kernel": jnp.zeros((3, 3, 3, 8))}}}}}
+    wrong = {"params": {"conv": {"kernel": jnp.zeros((3, 3, 3, 16))}, "extra": {"b": jnp.zeros(2)}}}
+    with pytest.raises(convert.ConversionError, match="embedding does not .* at: extra/b, conv/k"):
+        convert.graft(model, wrong, ("marn", "embedding"))
+
+
+# ----------------------------------------------------------------------------- security
+
+
+SOURCE_DIRS = ("jaxpose", "renderers", "bench", "reference")
+
+
+_PICKLERS = {"pickle", "_pickle", "cPickle", "dill", "cloudpickle", "joblib", "shelve"}
+
+
+def _constant(call: ast.Call, name: str):
+    """The value of keyword `name` if it is a literal, else the string "<expr>" (None if absent)."""
+    for k in call.keywords:
+        if k.arg == name:
+            return k.value.value if isinstance(k.value, ast.Constant) else "<expr>"
+    return None
+
+
+def unsafe_deserialisation(source: str, name: str = "<src>") -> list[str]:
+    """Imports of pickle-like modules (and of `torch.load` by name), `torch.load` without a
+    literal `weights_only=True`, `np.load(..., allow_pickle=...)` other than False, and
+    `read_pickle` calls, in Python source."""
+    found = []
+    for node in ast.walk(ast.parse(source, name)):
+        where = f"{name}:{getattr(node, 'lineno', 0)}"
+        if isinstance(node, ast.Import):
+            found += [f"{where} import {a.name}" for a in node.names
+                      if a.name.split(".")[0] in _PICKLERS]  # fmt: skip
+        elif isinstance(node, ast.ImportFrom):
+            module = (node.module or "").split(".")[0]
+            torch_load = module == "torch" and any(a.name == "load" for a in node.names)
+            if module in _PICKLERS or torch_load:
+                found.append(f"{where} from {node.module} import ...")
+        elif isinstance(node, ast.Call):
+            func = ast.unparse(node.func)
+            head, last = func.split(".")[0], func.split(".")[-1]
+            if last == "load" and "torch" in func and _constant(node, "weights_only") is not True:
+                found.append(f"{where} {func}(...) without weights_only=True")
+            if last == "load" and head in ("np", "numpy"):
+                if _constant(node, "allow_pickle") not in (None, False):
+                    found.append(f"{where} {func}(..., allow_pickle=...)")
+            if last == "read_pickle":
+                found.append(f"{where} {func}(...)")
+    return found
+
+
+@pytest.mark.parametrize(
+    "snippet, flagged",
+    [
+        ("import pickle", True),
+        ("import dill as d", True),
+        ("from pickle import loads", True),
+        ("from torch import load", True),
+        ("torch.load(f)", True),
+        ("torch.load(f, weights_only=False)", True),
+        ("torch.load(f, map_location='cpu', weights_only=True)", False),
+        ("np.load(f, allow_pickle=True)", True),
+        ("np.load(f)", False),
+        ("pd.read_pickle(f)", True),
+        ("x = 'pickle is only mentioned here'", False),
+    ],
+)
+def test_unsafe_deserialisation_scanner(snippet, flagged):
+    assert bool(unsafe_deserialisation(snippet)) == flagged
+
+
+def test_sources_do_not_unpickle():
+    files = sorted(p for d in SOURCE_DIRS for p in (REPO / d).rglob("*.py"))
+    assert len(files) > 30
+    found = [f for p in files
+             for f in unsafe_deserialisation(p.read_text(), str(p.relative_to(REPO)))]  # fmt: skip
+    assert not found, "\n".join(found)
+    uses = [p for p in files if "torch.load(" in p.read_text()]
+    assert REPO / "jaxpose" / "convert.py" in uses  # the scan does see the one torch reader

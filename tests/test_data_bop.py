@@ -2,13 +2,16 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from conftest import TINY_HW, edit_json
 from scipy.spatial.transform import Rotation
 
 from jaxpose.data import bop, objects
+from jaxpose.objects import ObjectSet
 
 H, W = 48, 64
 
@@ -355,3 +358,216 @@ def test_png_check_rejects_every_cut():
         data = cv2.imencode(".png", image)[1].tobytes()
         assert bop._png_problem(data) is None
         assert all(bop._png_problem(data[:n]) for n in range(8, len(data)))
+
+
+# ----------------------------------------------------------------------------- damaged
+
+
+@pytest.fixture
+def ds_copy(tiny_dataset_root, tmp_path):
+    """A copy of the tiny BOP dataset to damage."""
+    return Path(shutil.copytree(tiny_dataset_root, tmp_path / "ds"))
+
+
+def _test_split(root, **kw):
+    return bop.BopDataset(root, split="test", preset="synthetic", **kw)
+
+
+@pytest.mark.parametrize(
+    "damage, error, match",
+    [
+        (lambda p: p.unlink(), FileNotFoundError, r"missing model .*obj_000003\.ply for obj_id 3"),
+        (lambda p: p.write_bytes(b""), ValueError, r"obj_000003\.ply: mesh file is empty"),
+        (lambda p: p.write_text("ply\ngarbage"), ValueError, r"obj_000003\.ply: could not read"),
+    ],
+)
+def test_dataset_with_broken_model_names_it(ds_copy, damage, error, match):
+    damage(ds_copy / "models" / "obj_000003.ply")
+    ds = _test_split(ds_copy)
+    with pytest.raises(error, match=match):
+        ObjectSet.from_dataset(ds, num_points=10)
+
+
+SCENE = Path("test") / "000000"
+
+
+TARGETS = Path("test_targets_bop19.json")
+
+
+MODELS_INFO = Path("models") / "models_info.json"
+
+
+@pytest.mark.parametrize(
+    "rel, on_read",
+    [
+        (SCENE / "scene_camera.json", True),  # read on first use of the scene
+        (SCENE / "scene_gt.json", False),
+        (SCENE / "scene_gt_info.json", True),
+        (MODELS_INFO, False),
+        (TARGETS, False),
+    ],
+)
+def test_bop_missing_json_file(ds_copy, rel, on_read):
+    (ds_copy / rel).unlink()
+    pattern = f"missing BOP file .*{rel.as_posix()}"
+    with pytest.raises(FileNotFoundError, match=pattern):
+        ds = _test_split(ds_copy, targets_file="test_targets_bop19.json")
+        if on_read:
+            ds[0]
+
+
+@pytest.mark.parametrize(
+    "rel",
+    [SCENE / "scene_camera.json", SCENE / "scene_gt.json", SCENE / "scene_gt_info.json",
+     MODELS_INFO, TARGETS],
+)  # fmt: skip
+def test_bop_truncated_json_file(ds_copy, rel):
+    path = ds_copy / rel
+    path.write_text(path.read_text()[:40])
+    with pytest.raises(bop.BopFormatError, match=f"{rel.as_posix()}: not valid JSON"):
+        _test_split(ds_copy, targets_file="test_targets_bop19.json")[0]
+
+
+def test_bop_missing_or_unreadable_image_and_mask(ds_copy):
+    rgb = ds_copy / SCENE / "rgb"
+    (rgb / "000001.jpg").unlink()
+    (rgb / "000002.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    (ds_copy / SCENE / "mask_visib" / "000003_000000.png").unlink()
+    ds = _test_split(ds_copy)
+    ids = ds.image_ids()
+    with pytest.raises(FileNotFoundError, match=r"000001\.png \(or \.jpg\) \(scene 0 image 1\)"):
+        ds[ids.index((0, 1))]
+    bad = r"000002\.jpg: corrupt.*, cannot decode image \(scene 0 image 2\)"
+    with pytest.raises(bop.BopFormatError, match=bad):
+        ds[ids.index((0, 2))]
+    with pytest.raises(FileNotFoundError, match=r"000003_000000\.png \(scene 0 image 3\)"):
+        ds[ids.index((0, 3))]
+    assert ds[ids.index((0, 0))].rgb.shape == (*TINY_HW, 3)  # the other images still read
+
+
+def _del(*keys):
+    def fn(d):
+        for k in keys[:-1]:
+            d = d[k]
+        del d[keys[-1]]
+
+    return fn
+
+
+@pytest.mark.parametrize(
+    "rel, edit, match",
+    [
+        (SCENE / "scene_camera.json", _del("1", "cam_K"), "image 1: missing key 'cam_K'"),
+        (SCENE / "scene_camera.json", _del("1"), "image 1: no camera record"),
+        (SCENE / "scene_gt.json", _del("1", 0, "cam_t_m2c"), "instance 0: missing key 'cam_t_m2c'"),
+        (SCENE / "scene_gt.json", _del("1", 0, "obj_id"), "instance 0: missing key 'obj_id'"),
+        (SCENE / "scene_gt_info.json", _del("1", 0, "visib_fract"), "missing key 'visib_fract'"),
+        (SCENE / "scene_gt_info.json", _del("1"), "no list for image 1"),
+        (MODELS_INFO, _del("3", "diameter"), "object 3: missing key 'diameter'"),
+        (MODELS_INFO, _del("3", "size_y"), "object 3: missing key 'size_y'"),
+        (TARGETS, _del(0, "im_id"), "entry 0: missing key 'im_id'"),
+        (TARGETS, _del(0, "scene_id"), "entry 0: missing key 'scene_id'"),
+    ],
+)
+def test_bop_missing_key_names_file_and_key(ds_copy, rel, edit, match):
+    edit_json(ds_copy / rel, edit)
+    with pytest.raises(bop.BopFormatError, match=f"{rel.as_posix()}.*{match}"):
+        ds = _test_split(ds_copy, targets_file="test_targets_bop19.json")
+        ds[ds.image_ids().index((0, 1))]
+
+
+@pytest.mark.parametrize(
+    "cam_K, match",
+    [
+        ([114.5, 0, 64.6, 0, 114.7, 48.0, 0, 0], "expected 9 numbers, got 8"),
+        ([114.5, 0, 64.6, 0, 114.7, 48.0, 0, 0, 1, 0], "expected 9 numbers, got 10"),
+        (["114.5"] * 9, "expected 9 numbers"),
+        ("114.5 0 64.6 0 114.7 48 0 0 1", "expected 9 numbers"),
+        (None, "expected 9 numbers"),
+        ([114.5, 0, 64.6, 0, float("nan"), 48.0, 0, 0, 1], "non-finite value"),
+        ([114.5, 0, 64.6, 0, 114.7, float("inf"), 0, 0, 1], "non-finite value"),
+        ([0, 0, 64.6, 0, 114.7, 48.0, 0, 0, 1], "not an intrinsics matrix"),
+    ],
+)
+def test_bop_malformed_cam_K(ds_copy, cam_K, match):
+    def edit(cam):
+        cam["1"]["cam_K"] = cam_K
+
+    edit_json(ds_copy / SCENE / "scene_camera.json", edit)
+    ds = _test_split(ds_copy)
+    ids = ds.image_ids()
+    with pytest.raises(bop.BopFormatError, match=f"camera.json scene 0 image 1 cam_K: {match}"):
+        ds[ids.index((0, 1))]
+    ds[ids.index((0, 0))]  # the other records are fine
+
+
+@pytest.mark.parametrize(
+    "rel, edit, match",
+    [
+        (TARGETS, lambda t: t[0].update(im_id="0"), "im_id must be an integer, got '0'"),
+        (TARGETS, lambda t: t[0].update(obj_id=None), "obj_id must be an integer, got None"),
+        (TARGETS, lambda t: {"0": t}, "expected a list of targets"),
+        (SCENE / "scene_gt.json", lambda g: g.update({"../1": []}), "image ids must be integers"),
+        (SCENE / "scene_gt.json", lambda g: g["1"][0].update(obj_id=99), "unknown obj_id 99"),
+        (SCENE / "scene_gt.json", lambda g: g["1"][0].update(cam_R_m2c=[1] * 8), "expected 9 num"),
+    ],
+)  # fmt: skip
+def test_bop_malformed_values(ds_copy, rel, edit, match):
+    edit_json(ds_copy / rel, edit)
+    with pytest.raises(bop.BopFormatError, match=f"{rel.as_posix()}.*{match}"):
+        _test_split(ds_copy, targets_file="test_targets_bop19.json")
+
+
+def test_bop_missing_folders_and_unknown_names(ds_copy, tmp_path):
+    with pytest.raises(FileNotFoundError, match="BOP dataset root .*nowhere is not a folder"):
+        bop.BopDataset(tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match=r"split folder .*test_pbr does not exist.*'test'"):
+        bop.BopDataset(ds_copy, split="test_pbr")
+    with pytest.raises(ValueError, match="preset: unknown 'linemod'"):
+        bop.BopDataset(ds_copy, split="test", preset="linemod")
+    with pytest.raises(ValueError, match="obj_ids: object 42 is not in .*models_info.json"):
+        bop.BopDataset(ds_copy, split="test", obj_ids=[1, 42])
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(split="../test"), "split: '../test' leaves the dataset root"),
+        (dict(split="test/../../ds/test"), "split: .* leaves the dataset root"),
+        (dict(split="/etc"), "split: '/etc' must be a path inside"),
+        (dict(targets_file="../test_targets_bop19.json"), "targets_file: .* leaves the dataset"),
+        (dict(targets_file="/etc/passwd"), "targets_file: '/etc/passwd' must be a path inside"),
+        (dict(models_dir="../models"), "models_dir: '../models' leaves the dataset root"),
+    ],
+)
+def test_dataset_paths_stay_inside_the_root(ds_copy, kw, match):
+    with pytest.raises(bop.BopFormatError, match=match):
+        bop.BopDataset(ds_copy, **{"split": "test", "preset": "synthetic", **kw})
+
+
+def test_bop_reads_only_files_inside_the_root(ds_copy, monkeypatch):
+    """Every file a dataset opens (JSON, images, masks, models) lies inside its root, also when
+    the JSON holds hostile keys: image ids are integers, file names are built from them."""
+    opened = []
+    for name in ("_read_json", "_read_image"):
+        original = getattr(bop, name)
+
+        def spy(path, *args, _original=original, **kw):
+            opened.append(Path(path))
+            return _original(path, *args, **kw)
+
+        monkeypatch.setattr(bop, name, spy)
+
+    def hostile(cam):  # keys that are not image ids are ignored, never used as paths
+        cam["../../../etc/passwd"] = {"cam_K": [1] * 9}
+
+    edit_json(ds_copy / SCENE / "scene_camera.json", hostile)
+    for split, targets in (("train", None), ("test", "test_targets_bop19.json")):
+        ds = bop.BopDataset(ds_copy, split=split, preset="synthetic", targets_file=targets)
+        for i in range(len(ds)):
+            ds[i]
+        opened += [ds.model_path(o) for o in ds.obj_ids]
+    root = ds_copy.resolve()
+    assert len(opened) > 20
+    outside = [p for p in opened if not p.resolve().is_relative_to(root)]
+    assert not outside, outside

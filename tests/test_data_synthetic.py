@@ -226,3 +226,37 @@ def test_synthetic_preset_and_object_set_match_the_objects():
     s = synthetic.builtin_object_set(num_points=32)
     assert s.num_classes == len(objs)
     np.testing.assert_array_equal(s.symmetric, [o.obj_id in with_sym for o in objs])
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--height", "0"], "error: --height: expected >= 1, got 0"),
+        (["--scenes", "0"], "error: --scenes: expected >= 1, got 0"),
+        (["--max-objects", "-1"], "error: --max-objects: expected >= 1, got -1"),
+        (["--depth-range", "0", "1"], r"error: --depth-range: expected 0 < min <= max"),
+        (["--depth-range", "2", "1"], r"error: --depth-range: expected 0 < min <= max"),
+        (["--backgrounds", "nobg"], "error: background folder nobg does not exist"),
+        (["--test-scenes", "-2"], "error: --test-scenes: expected >= 0, got -2"),
+        (["--images-per-scene", "0"], "error: --images-per-scene: expected >= 1, got 0"),
+    ],
+)
+def test_synthetic_cli_bad_arguments(tmp_path, argv, match):
+    out = tmp_path / "synth"
+    base = ["--scenes", "1", "--images-per-scene", "1", "--test-scenes", "0", "--height", "24",
+            "--width", "32", "--no-progress"]  # fmt: skip
+    with pytest.raises(SystemExit, match=match):
+        synthetic.main(["--out", str(out), *base, *argv])
+    assert not out.exists()
+
+
+def test_synthetic_cli_refuses_foreign_or_other_dataset(tmp_path, tiny_dataset_root):
+    foreign = tmp_path / "photos"
+    foreign.mkdir()
+    with pytest.raises(SystemExit, match="photos exists but is not a complete jaxpose synthetic"):
+        synthetic.main(["--out", str(foreign), "--no-progress"])
+    with pytest.raises(SystemExit, match=r"holds another synthetic dataset \(num_scenes: 1 there"):
+        synthetic.main(["--out", str(tiny_dataset_root), "--no-progress"])

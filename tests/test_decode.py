@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import all_finite
 from scipy.spatial.transform import Rotation
 
 from jaxpose import decode as D
@@ -211,3 +212,16 @@ def test_bad_inputs_raise():
         dec(out, np.broadcast_to(K, (B, 3, 3)), _corners()[:1])
     with pytest.raises(ValueError, match="K_416"):
         dec(out, K, _corners())
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_decode_invalid_slots_hold_finite_filler(tiny_objects):
+    K_416 = jnp.array([[[400.0, 0, 207.5], [0, 400, 207.5], [0, 0, 1]]])
+    s, c = 13, tiny_objects.num_classes  # a net fed a NaN image: every output NaN
+    tails = {"quat": (4,), "offset": (2,), "t_z_m": (), "conf": ()}
+    out = {k: jnp.full((1, s, s, c, *tail), jnp.nan) for k, tail in tails.items()}
+    det = jax.jit(lambda o: D.decode(o, K_416, tiny_objects.box_corners(), max_detections=2))(out)
+    assert not bool(det.valid.any())
+    assert all_finite(det)  # as its docstring promises

@@ -3,16 +3,16 @@ results CSV (write -> read back gives the same poses; bop_toolkit's parsing rule
 on a tiny run folder (one checkpoint and two side by side)."""
 
 import dataclasses
-import functools
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
-from conftest import TINY_HW
+from conftest import cli_error, run_overrides
 
 from jaxpose import evaluate, metrics
 from jaxpose.bop_results import (
@@ -25,82 +25,6 @@ from jaxpose.bop_results import (
 )
 from jaxpose.data.bop import Instances, Sample
 from jaxpose.pipeline import Poses
-
-# ----------------------------------------------------------------------------- a tiny run folder
-
-
-def tiny_overrides(root) -> list[str]:
-    """configs/tiny on the conftest dataset (its generation parameters, so nothing regenerates)."""
-    return [
-        f"data.root={root}",
-        "data.synthetic_scenes=1",
-        "data.synthetic_images_per_scene=4",
-        "data.synthetic_test_scenes=1",
-        "data.synthetic_max_objects=2",
-        f"data.image_height={TINY_HW[0]}",
-        f"data.image_width={TINY_HW[1]}",
-        "loss.num_points=200",
-        "pipeline.conf_threshold=0.0",  # random nets: keep detections to draw and score
-        "pipeline.iterations=2",
-        "train.steps=2",
-        "train.progress=false",
-    ]
-
-
-def _random_like(abstract, key):
-    """Random variables / zero optimiser state with the checkpoint's structure: LeCun-normal
-    kernels, zero biases, unit BN scales and variances (as flax's init, minus MARN's zero head,
-    so refinement moves)."""
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract)
-    rng = np.random.default_rng(key)
-    out = []
-    for path, leaf in leaves:
-        names = [str(getattr(p, "key", getattr(p, "name", p))) for p in path]
-        shape, dtype = leaf.shape, leaf.dtype
-        if "opt_state" in names or not np.issubdtype(dtype, np.floating):
-            out.append(np.zeros(shape, dtype))
-        elif names[-1] in ("var", "scale"):
-            out.append(np.ones(shape, dtype))
-        elif names[-1] == "kernel":
-            fan_in = int(np.prod(shape[:-1]))
-            out.append((rng.normal(size=shape) / math.sqrt(fan_in)).astype(dtype))
-        else:
-            out.append(np.zeros(shape, dtype))
-    return jax.tree_util.tree_unflatten(treedef, out)
-
-
-@functools.cache
-def make_tiny_run(dataset_root: str) -> Path:
-    """A run folder as jaxpose.train leaves it (config.json, orbax checkpoint at step 2), with
-    random weights: writing the checkpoint directly costs seconds where
-    compiling a training step costs a minute on the 2-core CI machine. Shared by the tests of
-    evaluate, predict and plots (memoised per process). tests/test_evaluate.py::
-    test_real_training_run (slow) covers a run made by train_and_evaluate."""
-    from jaxpose.checkpoints import CheckpointIO, create_train_state, init_key, make_optimizer
-    from jaxpose.config import load_config, to_dict
-    from jaxpose.data.datasets import build_datasets
-    from jaxpose.objects import ObjectSet
-    from jaxpose.pipeline import PoseModel
-
-    workdir = Path(dataset_root).parent / "tiny_run"
-    workdir.mkdir()
-    cfg = load_config("configs/tiny", tiny_overrides(dataset_root))
-    (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
-    train_ds, _ = build_datasets(cfg)
-    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
-    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
-    optimizer = make_optimizer(cfg, 1)
-    abstract = jax.eval_shape(lambda: create_train_state(model, optimizer, init_key(0)))
-    state = _random_like(abstract, 0)
-    state = state.replace(step=np.asarray(2, np.int32))
-    CheckpointIO(workdir / "checkpoints", 3).save(2, state, {"loader": {}, "config": to_dict(cfg)})
-    return workdir
-
-
-@pytest.fixture(scope="session")
-def tiny_run(tiny_dataset_root):
-    return make_tiny_run(str(tiny_dataset_root))
-
 
 # ----------------------------------------------------------------------------- hand-made cases
 
@@ -525,7 +449,7 @@ def test_real_training_run(tiny_dataset_root, tmp_path):
     from jaxpose.config import load_config
     from jaxpose.train import train_and_evaluate
 
-    cfg = load_config("configs/tiny", [*tiny_overrides(tiny_dataset_root), "train.eval_every=2",
+    cfg = load_config("configs/tiny", [*run_overrides(tiny_dataset_root), "train.eval_every=2",
                                        "data.max_eval_images=2", "train.log_every=1"])  # fmt: skip
     work = tmp_path / "run"
     train_and_evaluate(cfg, work)
@@ -534,3 +458,25 @@ def test_real_training_run(tiny_dataset_root, tmp_path):
     predict.main(["--checkpoint", str(work), "--sample", "0", "--out", str(tmp_path / "p.png")])
     written = plots.main(["--run", str(work), "--out", str(tmp_path / "plots")])
     assert any(p.name == "train_losses.png" for p in written)
+
+
+# ----------------------------------------------------------------------------- CLI errors
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--split", "val"], r"split folder .*val does not exist \(folders: \["),
+        (["--targets", "../t.json"], "targets_file: '../t.json' leaves the dataset root"),
+        (["--targets", "nothere.json"], "missing BOP file .*nothere.json"),
+        (["--dataset-root", "nowhere"], "--dataset-root nowhere is not a folder"),
+        (["--step", "5"], r"no checkpoint step 5 in .*checkpoints \(steps: \[2\]\)"),
+    ],
+)
+def test_evaluate_cli_bad_dataset_arguments(tiny_run, capsys, argv, match):
+    from jaxpose import evaluate
+
+    err = cli_error(capsys, evaluate.main, ["--checkpoint", str(tiny_run), "--no-progress", *argv])
+    assert f"--checkpoint {tiny_run}" in err
+    assert re.search(match, err), err

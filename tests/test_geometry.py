@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import all_finite
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
@@ -446,3 +447,13 @@ def test_bad_shapes_raise_with_argument_name():
         g.project_points(np.eye(3), np.zeros((5, 2)))
     with pytest.raises(ValueError, match="in_hw"):
         g.intrinsics_for_resize(np.eye(3), (480, 640, 3), (416, 416))
+
+
+# ----------------------------------------------------------------------------- under jit
+
+
+def test_zero_quaternion_gives_identity_with_finite_gradient():
+    q = jnp.zeros(4)
+    np.testing.assert_allclose(g.quat_to_rotmat(q), np.eye(3))
+    grad = jax.jit(jax.grad(lambda q: jnp.sum(g.quat_to_rotmat(q) ** 2)))(q)
+    assert all_finite(grad)

@@ -1,10 +1,14 @@
 """renderers.mesh: loading (PLY / OBJ, colours, textures, units), sampling, diameter, topology,
 stacking. References: trimesh itself, float64 numpy brute force."""
 
+import warnings
+from pathlib import Path
+
 import numpy as np
 import PIL.Image
 import pytest
 import trimesh
+from conftest import write_bad_file
 
 from renderers import load_mesh, mesh_diameter, mesh_from_trimesh, sample_points, stack_meshes
 from renderers.mesh import mesh_topology
@@ -155,3 +159,49 @@ def test_stack_meshes_padding():
     assert np.all(np.asarray(batch.face_neighbors[1]) >= 0)
     with pytest.raises(ValueError, match="at least one"):
         stack_meshes([])
+
+
+# ----------------------------------------------------------------------------- bad files
+
+
+@pytest.mark.parametrize(
+    "name, kind, match",
+    [
+        ("missing.ply", None, "mesh file not found: .*missing.ply"),
+        ("empty.ply", "empty", "empty.ply: mesh file is empty"),
+        ("text.ply", "text", "text.ply: could not read mesh"),
+        ("image.ply", "png", "image.ply: could not read mesh"),
+        ("points.ply", "points", "points.ply: file contains no triangle faces"),
+        ("folder.ply", "folder", "folder.ply: is a folder"),
+        ("mesh.xyz123", "text", "mesh.xyz123: could not read mesh"),
+    ],
+)
+def test_mesh_file_errors_name_the_file(tmp_path, name, kind, match):
+    path = tmp_path / name
+    if kind is not None:
+        write_bad_file(path, kind)
+    with pytest.raises((FileNotFoundError, ValueError), match=match):
+        load_mesh(path)
+
+
+def _box_ply(path: Path, size_m: float, scale: float) -> Path:
+    trimesh.creation.box((size_m * scale,) * 3).export(path)
+    return path
+
+
+@pytest.mark.parametrize(
+    "size_m, file_scale, units, match",
+    [
+        (0.1, 1000.0, "m", r"173.2 m across \(> 5.0 m\) with units='m'.*pass units='mm'"),
+        (0.1, 1.0, "mm", r"0.0001732 m across \(< 0.005 m\) with units='mm'.*pass units='m'"),
+    ],
+)
+def test_mesh_with_wrong_units_warns(tmp_path, size_m, file_scale, units, match):
+    path = _box_ply(tmp_path / "box.ply", size_m, file_scale)
+    with pytest.warns(UserWarning, match=match):
+        load_mesh(path, units=units)
+    right = "mm" if units == "m" else "m"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the right units: no warning
+        mesh = load_mesh(path, units=right)
+    np.testing.assert_allclose(np.ptp(mesh.vertices, axis=0), size_m, rtol=1e-5)

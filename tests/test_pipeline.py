@@ -7,12 +7,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import TINY_HW, all_finite, random_like
 
-from jaxpose import geometry
+from jaxpose import decode, geometry
 from jaxpose.config import load_config, override
 from jaxpose.data.bop import BopDataset
 from jaxpose.objects import ObjectSet
-from jaxpose.pipeline import PoseModel, make_estimator, refine
+from jaxpose.pipeline import PoseModel, bounded_update, make_estimator, refine, sanitize_pose
+
+H, W = TINY_HW
 
 
 @pytest.fixture(scope="module")
@@ -189,3 +192,237 @@ def test_render_at_ground_truth_overlays_the_real_crop(setup):
     assert min(ious[(0.0, 0.0)]) >= 0.88, ious
     assert all(mean[(0.0, 0.0)] > mean[o] for o in offsets[1:]), mean
     assert max(shifted) < 0.5, shifted
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture(scope="module")
+def estimate(tiny_objects):
+    """make_estimator's function for 96 x 128 images (variables unused: shapes fail first)."""
+    cfg = load_config("configs/tiny", ["loss.num_points=50"])
+    K = np.array([[114.5, 0, 64.6], [0, 114.7, 48.0], [0, 0, 1]], np.float32)
+    return make_estimator(None, tiny_objects, {"K": K, "height": H, "width": W}, cfg)
+
+
+@pytest.mark.parametrize(
+    "images, match",
+    [
+        (np.zeros((H, W, 3), np.uint8), r"shape \(B, H, W, 3\) RGB, got \(96, 128, 3\)"),
+        (np.zeros((2, H, W, 1), np.uint8), r"RGB, got \(2, 96, 128, 1\)"),
+        (np.zeros((2, H, W, 4), np.uint8), r"RGB, got \(2, 96, 128, 4\)"),
+        (np.zeros((2, 3, H, W), np.float32), r"RGB, got \(2, 3, 96, 128\)"),
+        (np.zeros((2, H, W, 3), np.int32), "uint8 or float dtype, got int32"),
+        (np.zeros((2, H, W, 3), np.uint16), "uint8 or float dtype, got uint16"),
+        (np.zeros((2, H, W, 3), bool), "uint8 or float dtype, got bool"),
+        (np.zeros((2, H, W, 3), np.complex64), "uint8 or float dtype, got complex64"),
+        (np.zeros((2, 2 * H, 2 * W, 3), np.uint8), "expected 96 x 128 images .* got 192 x 256"),
+        ([np.zeros((H, W, 3), np.uint8)], r"expected an array .* got list"),
+    ],
+)
+def test_estimator_rejects_bad_image_arrays(estimate, images, match):
+    with pytest.raises(ValueError, match=f"images: .*{match}"):
+        estimate(images)
+
+
+@pytest.mark.parametrize(
+    "camera, match",
+    [
+        (np.eye(3)[:2], r"3 x 3 intrinsics matrix, got shape \(2, 3\)"),
+        (np.full((3, 3), np.nan), "finite 3 x 3 intrinsics"),
+        (np.arange(9.0), r"got shape \(9,\)"),
+    ],
+)
+def test_estimator_rejects_bad_camera(tiny_objects, camera, match):
+    cfg = load_config("configs/tiny")
+    with pytest.raises(ValueError, match=f"camera: .*{match}"):
+        make_estimator(None, tiny_objects, camera, cfg)
+
+
+@pytest.mark.parametrize(
+    "camera, match",
+    [
+        ({"height": H, "width": W}, "needs a 'K' entry"),
+        (np.zeros((3, 3)), "not an intrinsics matrix"),
+        ([[114.5, 0, 64.6], [0.5, 114.7, 48.0], [0, 0, 1]], "not an intrinsics matrix"),
+        ({"K": np.eye(3), "height": H}, "both 'height' and 'width'"),
+        ({"K": [["a"] * 3] * 3}, "not a numeric"),
+    ],
+)
+def test_estimator_rejects_camera_without_intrinsics(tiny_objects, camera, match):
+    with pytest.raises(ValueError, match=f"camera: .*{match}"):
+        make_estimator(None, tiny_objects, camera, load_config("configs/tiny"))
+
+
+TINY_CFG = ["loss.num_points=50", "pipeline.max_detections=2", "pipeline.iterations=2"]
+
+
+@pytest.fixture(scope="module")
+def model(tiny_objects):
+    cfg = load_config("configs/tiny", TINY_CFG)
+    return PoseModel(cfg=cfg, num_classes=tiny_objects.num_classes)
+
+
+@pytest.fixture(scope="module")
+def random_variables(model):
+    """Random variables of both nets without compiling `init` (MARN's update head random too,
+    so refinement moves)."""
+    return random_like(jax.eval_shape(model.init, jax.random.key(0, impl="rbg")), 0)
+
+
+@pytest.fixture(scope="module")
+def scene(tiny_dataset_root):
+    s = BopDataset(tiny_dataset_root, split="test", preset="synthetic")[0]
+    return jnp.asarray(s.rgb[None], jnp.float32) / 255.0, jnp.asarray(s.K[None])
+
+
+def test_sanitize_pose_marks_and_replaces_bad_poses():
+    eye = np.eye(3, dtype=np.float32)
+    R = np.stack([eye, np.full((3, 3), np.nan), eye, eye, eye, np.full((3, 3), np.inf)])
+    t = np.array(
+        [[0, 0, 0.7], [0, 0, 0.7], [0, 0, -0.5], [0, 0, 0.01], [np.inf, 0, 1], [0, 0, 0.7]],
+        np.float32,
+    )
+    R_out, t_out, ok = jax.jit(sanitize_pose, static_argnums=2)(R, t, 0.05)
+    np.testing.assert_array_equal(ok, [True, False, False, False, False, False])
+    assert all_finite((R_out, t_out))
+    np.testing.assert_array_equal(R_out[1:], np.broadcast_to(eye, (5, 3, 3)))
+    np.testing.assert_array_equal(t_out[1:], np.broadcast_to([0, 0, 1.0], (5, 3)))
+    np.testing.assert_array_equal(t_out[0], t[0])
+
+
+def test_bounded_update_clamps_huge_and_non_finite_marn_outputs(model):
+    p = model.cfg.pipeline
+    n = 6
+    R = jnp.broadcast_to(jnp.eye(3), (1, n, 3, 3))
+    t = jnp.array([[[0, 0, 0.5]] * 5 + [[0, 0, 0.1]]], jnp.float32)
+    K = jnp.broadcast_to(jnp.array([[114.5, 0, 64.6], [0, 114.7, 48.0], [0, 0, 1]]), (1, n, 3, 3))
+    inf, nan = np.inf, np.nan
+    out = {
+        "dq": jnp.array([[[1e30, 1e30, 0, 0], [inf, 0, 0, 0], [0, 0, 0, 0], [nan, 1, 0, 0],
+                          [1, 0, 0, 0], [1, 0, 0, 0]]]),
+        "dc_px": jnp.array([[[1e9, -1e9], [inf, -inf], [nan, nan], [3, 4], [0, 0], [0, 0]]]),
+        "dz": jnp.array([[-1e9, 1e9, nan, inf, -inf, -1e9]]),
+    }  # fmt: skip
+    R_new, t_new = jax.jit(lambda *a: bounded_update(*a, model.cfg))(R, t, out, K)
+    assert all_finite((R_new, t_new))
+    c0, z0 = geometry.center_from_translation(t, K)
+    c1, z1 = geometry.center_from_translation(t_new, K)
+    assert float(jnp.abs(c1 - c0).max()) <= p.max_dc_px + 1e-3
+    assert float(jnp.abs(z1 - z0).max()) <= p.max_dt_z_m + 1e-6
+    assert float(z1.min()) >= p.min_t_z_m - 1e-6  # never behind the camera
+    # clamped to +-max_dt_z_m and >= min_t_z_m; non-finite steps are no step
+    np.testing.assert_allclose(z1[0], [0.25, 0.75, 0.5, 0.5, 0.5, p.min_t_z_m], atol=1e-6)
+    np.testing.assert_allclose(c1[0, 1:3], c0[0, 1:3], atol=1e-4)  # +-inf, NaN shifts: none
+    for k in (1, 2, 3):  # non-finite or zero dq: no rotation
+        np.testing.assert_allclose(R_new[0, k], np.eye(3), atol=1e-6)
+
+
+def _ppn_outputs(c, conf=0.1, fill=None, t_z=0.8, quat_scale=1.0):
+    s = 13
+    out = {
+        "quat": jnp.zeros((1, s, s, c, 4)).at[..., 0].set(quat_scale),
+        "offset": jnp.full((1, s, s, c, 2), 0.5),
+        "t_z_m": jnp.full((1, s, s, c), t_z),
+        "conf": jnp.full((1, s, s, c), conf),
+    }
+    if fill is not None:
+        out = {k: jnp.full_like(v, fill) for k, v in out.items()}
+    return out
+
+
+def _detect_and_refine(model, tiny_objects, variables):
+    p = model.cfg.pipeline
+    corners = tiny_objects.box_corners()
+
+    @jax.jit
+    def run(out, images, K):
+        """estimate_poses after the PPN: decode, refine, valid = detected & refined."""
+        K_416 = geometry.intrinsics_for_resize(K, (H, W), (416, 416))
+        det = decode.decode(out, K_416, corners, max_detections=p.max_detections,
+                            conf_threshold=p.conf_threshold, nms_iou=p.nms_iou)  # fmt: skip
+        ref = refine(model, variables["marn"], tiny_objects, images, K, det.R, det.t,
+                     det.class_idx, 1)  # fmt: skip
+        return det, ref, det.valid.reshape(-1) & ref.valid
+
+    return run
+
+
+@pytest.mark.parametrize(
+    "outputs",
+    [
+        dict(conf=0.1),  # nothing above the threshold
+        dict(fill=np.nan),  # a net fed a NaN image
+        dict(fill=0.0),  # zero quaternions, zero depth, zero confidence
+        dict(conf=1.0, t_z=np.inf, quat_scale=1e30),  # saturated: depth head overflowed
+    ],
+    ids=["below-threshold", "nan", "zeros", "overflow"],
+)
+def test_no_detection_then_refinement_stays_finite(model, tiny_objects, random_variables, scene,
+                                                   outputs):  # fmt: skip
+    images, K = scene
+    run = _detect_and_refine(model, tiny_objects, random_variables)
+    det, ref, valid = run(_ppn_outputs(tiny_objects.num_classes, **outputs), images, K)
+    assert not bool(valid.any())
+    assert all_finite((ref.R_iters, ref.t_iters, ref.attention, det.score, det.class_idx))
+    if outputs.get("conf") == 0.1:
+        assert not bool(det.valid.any())
+        np.testing.assert_array_equal(det.score, 0.0)
+
+
+@pytest.fixture(scope="module")
+def refine_bad_poses(model, tiny_objects):
+    """Jitted refinement of 6 poses of one image: good, behind the camera, NaN rotation, far
+    outside the image, infinite depth, the rotation of a zero quaternion at a good place."""
+    R0 = jnp.broadcast_to(jnp.eye(3), (1, 6, 3, 3))
+    R0 = R0.at[0, 2].set(jnp.nan).at[0, 5].set(geometry.quat_to_rotmat(jnp.zeros(4)))
+    t0 = jnp.array([[[0, 0, 0.7], [0, 0, -0.5], [0, 0, 0.7], [50, 0, 0.7], [0, 0, jnp.inf],
+                     [0.02, 0, 0.7]]], jnp.float32)  # fmt: skip
+    idx = jnp.array([[0, 1, 2, 3, 4, 5]], jnp.int32)
+    run = jax.jit(lambda v, im, K: refine(model, v, tiny_objects, im, K, R0, t0, idx, 2))
+    return run, np.array([True, False, False, False, False, True])
+
+
+def test_refine_bad_poses_finite_and_masked(refine_bad_poses, random_variables, scene):
+    run, expected = refine_bad_poses
+    images, K = scene
+    ref = run(random_variables["marn"], images, K)
+    np.testing.assert_array_equal(ref.valid, expected)
+    assert all_finite((ref.R_iters, ref.t_iters, ref.attention))
+    # non-finite and behind-camera inputs start from the finite placeholder pose
+    np.testing.assert_array_equal(ref.t_iters[[1, 2, 4], 0], np.broadcast_to([0, 0, 1.0], (3, 3)))
+    np.testing.assert_array_equal(ref.R_iters[[1, 2, 4], 0], np.broadcast_to(np.eye(3), (3, 3, 3)))
+
+
+def test_refine_nan_image_and_huge_marn_update(refine_bad_poses, random_variables, model, scene):
+    run, expected = refine_bad_poses
+    images, K = scene
+    p = model.cfg.pipeline
+    bad_images = images.at[:, : H // 2].set(jnp.nan).at[:, H // 2 :, :10].set(jnp.inf)
+    ref = run(random_variables["marn"], bad_images, K)
+    assert all_finite((ref.R_iters, ref.t_iters, ref.attention))
+    assert ref.valid.dtype == jnp.bool_ and not bool(ref.valid[~expected].any())
+
+    huge = dict(random_variables["marn"])
+    huge["params"] = {**huge["params"]}
+    huge["params"]["pose_block"] = jax.tree.map(lambda x: x * 1e4, huge["params"]["pose_block"])
+    ref = run(huge, images, K)
+    assert all_finite((ref.R_iters, ref.t_iters, ref.attention))
+    dz = np.abs(np.diff(np.asarray(ref.t_iters[:, :, 2]), axis=1))
+    assert dz[expected].max() <= p.max_dt_z_m + 1e-5
+    assert float(np.asarray(ref.t_iters[:, :, 2]).min()) > 0
+    np.testing.assert_allclose(np.linalg.det(np.asarray(ref.R_iters[expected])), 1.0, atol=1e-4)
+
+
+def test_estimator_with_no_detection_and_nan_image(tiny_objects, random_variables,
+                                                   tiny_dataset_root):  # fmt: skip
+    """The whole jitted estimator: nothing above the threshold and one NaN image."""
+    cfg = load_config("configs/tiny", [*TINY_CFG, "pipeline.conf_threshold=1.01"])
+    ds = BopDataset(tiny_dataset_root, split="test", preset="synthetic")
+    est = make_estimator(random_variables, tiny_objects, ds[0].K, cfg)
+    images = np.stack([ds[0].rgb, ds[1].rgb]).astype(np.float32) / 255.0
+    images[1] = np.nan
+    poses = est(images)
+    assert not bool(poses.valid.any())
+    np.testing.assert_array_equal(poses.score, 0.0)
+    assert all_finite(poses)

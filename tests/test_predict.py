@@ -4,11 +4,13 @@ the MARN strip layout, and the CLI on a tiny run folder."""
 
 import json
 import math
+import re
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from test_evaluate import make_tiny_run
+from conftest import TINY_HW, cli_error, write_bad_file
 
 from jaxpose import predict
 from jaxpose.data.bop import BopDataset
@@ -284,11 +286,6 @@ def test_compose_strip_layout_and_tiles():
 # ----------------------------------------------------------------------------- CLI
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tiny_dataset_root):
-    return make_tiny_run(str(tiny_dataset_root))
-
-
 def test_cli_bop_image_overlay_strip_and_json(tiny_run, tiny_dataset_root, tmp_path):
     image_path = tiny_dataset_root / "test" / "000000" / "rgb" / "000001.jpg"
     out, strip, js = tmp_path / "o.png", tmp_path / "s.png", tmp_path / "p.json"
@@ -375,3 +372,81 @@ def test_cli_errors_name_the_file(tiny_run, tmp_path, capsys):
     fails(["--checkpoint", str(tiny_run), "--image", str(good), "--camera", str(cam)], "weird_cam")
     cam.write_text(json.dumps({"K": K.tolist(), "height": 480, "width": 640}))
     fails(["--checkpoint", str(tiny_run), "--image", str(good), "--camera", str(cam)], "480")
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture
+def photo(tiny_dataset_root, tmp_path):
+    """A test image outside any BOP scene folder (so no camera is found next to it)."""
+    path = tmp_path / "photo.png"
+    image = tiny_dataset_root / "test" / "000000" / "rgb" / "000001.jpg"
+    cv2.imwrite(str(path), cv2.imread(str(image)))
+    return path
+
+
+def _camera_file(tmp_path, content) -> Path:
+    path = tmp_path / "cam_bad.json"
+    path.write_text(content if isinstance(content, str) else json.dumps(content))
+    return path
+
+
+GOOD_K = [[114.5, 0, 64.6], [0, 114.7, 48.0], [0, 0, 1]]
+
+
+@pytest.mark.parametrize(
+    "image, camera, match",
+    [
+        (("missing.png", None), None, "image .*missing.png does not exist"),
+        (("empty.png", "empty"), None, "cannot read image .*empty.png"),
+        (("garbage.png", "garbage"), None, "cannot read image .*garbage.png"),
+        (("text.jpg", "text"), None, "cannot read image .*text.jpg"),
+        (("folder.png", "folder"), None, "image .*folder.png does not exist"),
+        (None, None, "--camera is needed for .*photo.png"),
+        (None, "missing", "camera file .*cam_missing.json does not exist"),
+        (None, "{not json", "camera file .*cam_bad.json: not valid JSON"),
+        (None, {"K": [1, 2, 3]}, r"cam_bad.json: malformed K, .*got shape \(3,\)"),
+        (None, {"K": [["114.5", "a", "b"]] * 3}, "cam_bad.json: malformed K"),
+        (None, {"K": [[float("nan")] * 3] * 3}, "cam_bad.json: malformed K: .*non-finite"),
+        (None, {"K": [[-114.5, 0, 64.6], [0, 114.7, 48.0], [0, 0, 1]]}, "malformed K.*fx, fy > 0"),
+        (None, {"cam_K": [114.5, 0, 64.6, 0, 114.7, 48.0]}, "cam_bad.json: malformed K"),
+        (None, {"f": 114.5}, "cam_bad.json: malformed K, expected a key 'K', 'cam_K'"),
+        (None, {"K": GOOD_K, "height": "96", "width": 128}, "height and width must be positive"),
+        (None, {"K": GOOD_K, "height": 480, "width": 640}, r"is \(96, 128\).*says \(480, 640\)"),
+        (None, {"K": [[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]]},
+         r"principal point \(325.3, 242\) lies outside the 128 x 96 image"),
+    ],
+)  # fmt: skip
+def test_predict_cli_bad_image_or_camera(tmp_path, photo, capsys, image, camera, match):
+    """Input files are checked before any model loads (the run folder here is empty)."""
+    image_path = photo if image is None else tmp_path / image[0]
+    if image is not None and image[1] is not None:
+        write_bad_file(image_path, image[1])
+    args = ["--checkpoint", str(tmp_path), "--image", str(image_path)]
+    args += ["--out", str(tmp_path / "o.png")]
+    if camera == "missing":
+        args += ["--camera", str(tmp_path / "cam_missing.json")]
+    elif camera is not None:
+        args += ["--camera", str(_camera_file(tmp_path, camera))]
+    elif image is not None:
+        args += ["--camera", str(_camera_file(tmp_path, {"K": GOOD_K}))]
+    err = cli_error(capsys, predict.main, args)
+    assert len(err.strip().splitlines()) == 1, err
+    assert re.search(match, err), err
+
+
+@pytest.mark.parametrize(
+    "write",
+    [
+        lambda p, im: cv2.imwrite(str(p), cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)),  # grayscale
+        lambda p, im: cv2.imwrite(str(p), cv2.cvtColor(im, cv2.COLOR_RGB2BGRA)),  # with alpha
+        lambda p, im: cv2.imwrite(str(p), im.astype(np.uint16) * 257),  # 16 bit
+    ],
+    ids=["gray", "rgba", "16bit"],
+)
+def test_predict_reads_other_image_formats_as_rgb8(tmp_path, write):
+    im = np.random.default_rng(0).integers(0, 255, (*TINY_HW, 3), np.uint8)
+    write(tmp_path / "x.png", im)
+    rgb = predict.read_image(tmp_path / "x.png")
+    assert rgb.shape == (*TINY_HW, 3) and rgb.dtype == np.uint8

@@ -15,6 +15,7 @@ import numpy as np
 import optax
 import pytest
 import trimesh
+from conftest import all_finite
 
 from renderers import Mesh, mesh_from_trimesh, render, stack_meshes
 from renderers.antialias import antialias
@@ -612,3 +613,47 @@ def test_input_errors_name_the_argument():
         render([meshes], obj, R, t, K)
     with pytest.raises(ValueError, match="near_m"):
         render(meshes, obj, R, t, K, near_m=0.0)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def _render_args(b=2):
+    R = jnp.broadcast_to(jnp.eye(3), (b, 3, 3))
+    t = jnp.broadcast_to(jnp.array([0.0, 0, 0.6]), (b, 3))
+    K = jnp.broadcast_to(jnp.array([[80.0, 0, 31.5], [0, 80, 31.5], [0, 0, 1]]), (b, 3, 3))
+    return jnp.zeros((b,), jnp.int32), R, t, K
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(R=jnp.eye(3)), r"R must have shape \(2, 3, 3\), got \(3, 3\)"),
+        (dict(t=jnp.zeros((3, 3))), r"t must have shape \(2, 3\), got \(3, 3\)"),
+        (dict(K=jnp.eye(3)), r"K must have shape \(2, 3, 3\), got \(3, 3\)"),
+        (dict(obj_idx=jnp.zeros(2)), "obj_idx must be an integer array, got float32"),
+        (dict(obj_idx=0), r"obj_idx must have shape \('B',\), got \(\)"),
+        (dict(height=0), "height and width must be > 1, got 0 x 64"),
+        (dict(background=jnp.zeros((4,))), r"background must be scalar, \(3,\) or"),
+        (dict(light_dir_cam=(0.0, 1.0)), r"light_dir_cam must be \(3,\) or \(B, 3\)"),
+        (dict(backend="opengl"), "backend must be 'warp' or 'jax', got 'opengl'"),
+        (dict(meshes=[]), "meshes must be a MeshBatch, got list"),
+    ],
+)
+def test_render_argument_errors(tiny_objects, change, match):
+    obj_idx, R, t, K = _render_args()
+    kw = dict(meshes=tiny_objects.meshes, obj_idx=obj_idx, R=R, t=t, K=K, height=64, width=64)
+    with pytest.raises((ValueError, TypeError), match=f"render: {match}"):
+        render(**{**kw, **change})
+
+
+def test_render_bad_poses_under_jit_are_empty_and_finite(tiny_objects):
+    obj_idx, R, t, K = _render_args(7)
+    t = t.at[1].set(jnp.nan).at[2].set(jnp.inf).at[3, 2].set(-0.6).at[4].set([1e20, 1e20, 1e-3])
+    R = R.at[5].set(jnp.nan)
+    obj_idx = obj_idx.at[6].set(tiny_objects.num_classes + 3)  # out of range
+    out = jax.jit(lambda *a: render(tiny_objects.meshes, *a, height=64, width=64))(obj_idx, R, t, K)
+    assert all_finite(out)
+    covered = np.asarray((out.tri_id >= 0).sum(axis=(1, 2)))
+    assert covered[0] > 100 and not covered[1:].any(), covered
+    assert float(jnp.abs(out.rgb[1:]).max()) == 0.0

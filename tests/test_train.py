@@ -3,20 +3,18 @@ the loss of one device, and a run killed with SIGKILL resumes to the same parame
 uninterrupted one (bit for bit on CPU)."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from conftest import TINY_DATA, TINY_HW
+from conftest import REPO, subprocess_env, train_overrides
 
 from jaxpose.checkpoints import create_train_state, init_key, make_optimizer, params_of
 from jaxpose.config import load_config, override
@@ -33,33 +31,10 @@ from jaxpose.objects import ObjectSet
 from jaxpose.pipeline import PoseModel
 from jaxpose.train import make_train_step
 
-REPO = Path(__file__).resolve().parent.parent
-
-
-def tiny_overrides(root, steps):
-    return [
-        f"data.root={root}",
-        f"data.image_height={TINY_HW[0]}",
-        f"data.image_width={TINY_HW[1]}",
-        f"data.synthetic_scenes={TINY_DATA['num_scenes']}",
-        f"data.synthetic_images_per_scene={TINY_DATA['images_per_scene']}",
-        f"data.synthetic_test_scenes={TINY_DATA['num_test_scenes']}",
-        f"data.synthetic_max_objects={TINY_DATA['max_objects']}",
-        f"data.synthetic_seed={TINY_DATA['seed']}",
-        "data.augment=false",
-        "data.num_workers=0",
-        "loss.num_points=200",
-        f"train.steps={steps}",
-        "train.checkpoint_every=1",
-        "train.log_every=1",
-        "train.eval_every=0",
-        "train.progress=false",
-    ]
-
 
 @pytest.fixture(scope="module")
 def step_setup(tiny_dataset_root):
-    cfg = load_config("configs/tiny", tiny_overrides(tiny_dataset_root, 1))
+    cfg = load_config("configs/tiny", train_overrides(tiny_dataset_root, 1))
     ds = BopDataset(tiny_dataset_root, split="train")
     objects = ObjectSet.from_dataset(ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
@@ -278,7 +253,7 @@ def sharded_losses(root):
     """Loss and gradient norm of one step on a mesh of 1 device and of all devices."""
     from jaxpose.train import replicate, shard_batch
 
-    cfg = load_config("configs/tiny", tiny_overrides(root, 1))
+    cfg = load_config("configs/tiny", train_overrides(root, 1))
     ds = BopDataset(root, split="train")
     objects = ObjectSet.from_dataset(ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
@@ -303,19 +278,11 @@ def sharded_losses(root):
     return out
 
 
-def _env(**extra):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    env["JAX_PLATFORMS"] = "cpu"
-    env.update(extra)
-    return env
-
-
 def test_sharded_step_matches_one_device(tiny_dataset_root):
     script = SHARDING_SCRIPT.format(tests=str(REPO / "tests"), root=str(tiny_dataset_root))
     proc = subprocess.run(
         [sys.executable, "-c", script],
-        env=_env(XLA_FLAGS=SHARDING_XLA_FLAGS),
+        env=subprocess_env(XLA_FLAGS=SHARDING_XLA_FLAGS),
         capture_output=True,
         text=True,
         timeout=900,
@@ -340,7 +307,7 @@ def _train_cmd(root, workdir, steps, resume=False):
     ]
     if resume:
         cmd.append("--resume")
-    return cmd + tiny_overrides(root, steps)
+    return cmd + train_overrides(root, steps)
 
 
 def _final_params(workdir):
@@ -352,7 +319,7 @@ def _final_params(workdir):
 
 def test_killed_run_resumes_bit_for_bit(tiny_dataset_root, tmp_path):
     steps = 4
-    env = _env()
+    env = subprocess_env()
     full = subprocess.run(
         _train_cmd(tiny_dataset_root, tmp_path / "full", steps),
         cwd=REPO,

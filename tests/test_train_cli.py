@@ -3,6 +3,7 @@
 checkpoint; --resume without a checkpoint is an error naming the workdir (--resume-or-start
 starts a new run there); a resumed run's metrics.jsonl holds every step once."""
 
+import errno
 import json
 import os
 import re
@@ -11,10 +12,11 @@ import subprocess
 import sys
 import threading
 import time
+from collections import namedtuple
 from pathlib import Path
 
 import pytest
-from test_train import REPO, _env, tiny_overrides
+from conftest import REPO, cli_error, subprocess_env, train_overrides
 
 from jaxpose import train
 
@@ -29,10 +31,10 @@ STALE = {"split": "train", "L_total": -1.0}  # a row the runs below must drop
 def _start(root, workdir, steps, *args):
     """A training subprocess; its stdout / stderr go to files beside the workdir."""
     cmd = [sys.executable, "-m", "jaxpose.train", "--config", "configs/tiny"]
-    cmd += ["--workdir", str(workdir), *tiny_overrides(root, steps), *args]
+    cmd += ["--workdir", str(workdir), *train_overrides(root, steps), *args]
     out = open(f"{workdir}.out", "w")  # closed by _finish
     err = open(f"{workdir}.err", "w")
-    proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=out, stderr=err, text=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=subprocess_env(), stdout=out, stderr=err, text=True)
     proc.logs = (out, err)
     return proc
 
@@ -212,3 +214,87 @@ def test_drop_rows_after(tmp_path):
     assert train.drop_rows_after(path, 2) == 3
     assert [json.loads(x) for x in path.read_text().splitlines()] == rows[:3]
     assert train.drop_rows_after(path, 2) == 0
+
+
+# ----------------------------------------------------------------------------- setup errors
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--config", "configs/tiny", "train.stepz=3"], "'train.stepz' (did you mean 'train.st"),
+        (["--config", "configs/tiyn"], "config 'configs/tiyn' not found"),
+        (["--config", "configs/tiny", "data.augment=2"], "data.augment: expected a boolean"),
+    ],
+)
+def test_train_cli_config_errors(capsys, argv, needle):
+    from jaxpose import train
+
+    err = cli_error(capsys, train.main, argv)
+    assert needle in err, err
+
+
+@pytest.mark.parametrize(
+    "overrides, needle",
+    [
+        (["data.dataset=lm", "data.root={tmp}/nowhere"], "nowhere"),
+        (["train.init_from={tmp}/no_weights"], "no_weights"),
+    ],
+)
+def test_train_cli_setup_errors_are_one_line(capsys, tmp_path, tiny_dataset_root, overrides,
+                                             needle):  # fmt: skip
+    """Bad data / pretrained-weight paths found while a run is set up: one line, no traceback."""
+    from jaxpose import train
+
+    extra = [o.format(tmp=tmp_path) for o in overrides]
+    argv = ["--config", "configs/tiny", "--workdir", str(tmp_path / "run"),
+            *train_overrides(tiny_dataset_root, 1), *extra]  # fmt: skip
+    err = cli_error(capsys, train.main, argv)
+    assert needle in err and "Traceback" not in err, err
+
+
+# ----------------------------------------------------------------------------- workdirs
+
+
+def test_workdir_that_is_a_file_fails_before_training(tmp_path):
+    from jaxpose import train
+
+    blocked = tmp_path / "run.txt"
+    blocked.write_text("a file")
+    data_root = tmp_path / "never_generated"
+    with pytest.raises(SystemExit, match=r"workdir .*run.txt is a file, not a folder"):
+        train.main(["--config", "configs/tiny", "--workdir", str(blocked),
+                    f"data.root={data_root}"])  # fmt: skip
+    assert not data_root.exists()  # failed before any data was generated
+    with pytest.raises(SystemExit, match=r"workdir .*run.txt/sub is not writable"):
+        train.check_workdir(blocked / "sub")
+
+
+def test_unwritable_workdir(tmp_path, monkeypatch):
+    from jaxpose import train
+
+    def refuse(self, data):
+        raise PermissionError(errno.EACCES, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "write_bytes", refuse)
+    with pytest.raises(SystemExit, match=r"workdir .*ro_run is not writable: .*Permission denied"):
+        train.check_workdir(tmp_path / "ro_run")
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root ignores modes")
+def test_read_only_workdir(tmp_path):
+    from jaxpose import train
+
+    ro = tmp_path / "ro"
+    ro.mkdir(mode=0o500)
+    with pytest.raises(SystemExit, match=r"workdir .*ro/run is not writable"):
+        train.check_workdir(ro / "run")
+
+
+def test_full_disk_workdir(tmp_path, monkeypatch):
+    from jaxpose import train
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(train.shutil, "disk_usage", lambda p: usage(2**40, 2**40, 10 * 2**20))
+    with pytest.raises(SystemExit, match=r"workdir .*: only 10 MiB free, need >= 200 MiB"):
+        train.check_workdir(tmp_path / "run")

@@ -1,0 +1,62 @@
+"""jaxpose.config: overrides, config files and names; every error names the key or file."""
+
+import pytest
+
+from jaxpose.config import ConfigError, load_config
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ("train.stepz=3", r"unknown config key 'train.stepz' \(did you mean 'train.steps'\?"),
+        ("steps=3", r"unknown config key 'steps' \(did you mean 'train.steps'\?"),
+        ("trian.steps=3", r"unknown config key 'trian.steps' \(did you mean 'train.steps'"),
+        ("train.steps.x=3", "unknown config key 'train.steps.x'"),
+        ("train.steps=abc", "train.steps: expected an integer, got 'abc'"),
+        ("train.steps=1.5", "train.steps: expected an integer, got '1.5'"),
+        ("train.steps=", "train.steps: expected an integer, got ''"),
+        ("train.learning_rate=fast", "train.learning_rate: expected a number, got 'fast'"),
+        ("train.learning_rate=nan", "train.learning_rate: expected a number, got nan"),
+        ("data.augment=maybe", "data.augment: expected a boolean, got 'maybe'"),
+        ("model.dtype=float16", r"model.dtype: must be one of \('float32', 'bfloat16'\)"),
+        ("model.variant=5", r"model.variant: must be one of \(1, 2, 3, 4\), got 5"),
+        ("pipeline.crop_size=100", "pipeline.crop_size must be a multiple of 64, got 100"),
+        ("train.batch_size=0", "train.batch_size must be >= 1"),
+        ("model.marn_width=0", r"model.\*_width must be > 0"),
+        ("model.marn_pose_width=-1", r"model.marn_pose_width: >= 0"),
+        ("train.steps", "override 'train.steps' is not of the form section.field=value"),
+        ("train=3", "train is a section, set one of its fields"),
+    ],
+)
+def test_config_override_errors_name_the_key(override, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config("configs/tiny", [override])
+
+
+def test_config_fraction_override_is_accepted():
+    assert load_config("configs/tiny", ["model.ppn_width=1/8"]).model.ppn_width == 0.125
+
+
+@pytest.mark.parametrize(
+    "source, match",
+    [
+        ("def get_config():\n    return override(Config(), **{'train.stepz': 3})\n",
+         r"bad_cfg.py: unknown config key 'train.stepz' \(did you mean 'train.steps'"),
+        ("def get_config():\n    return override(Config(), **{'train.steps': '3'})\n",
+         r"bad_cfg.py: train.steps: expected int, got '3'"),
+        ("def get_config(:\n", r"bad_cfg.py: cannot load the config \(SyntaxError"),
+        ("import no_such_module_xyz\n", r"bad_cfg.py: cannot load the config \(ModuleNotFound"),
+        ("x = 1\n", r"bad_cfg.py: defines no get_config\(\)"),
+        ("def get_config():\n    return {'train': {}}\n", r"get_config\(\) must return jaxpose"),
+    ],
+)  # fmt: skip
+def test_config_file_errors_name_the_file(tmp_path, source, match):
+    path = tmp_path / "bad_cfg.py"
+    path.write_text("from jaxpose.config import Config, override\n" + source)
+    with pytest.raises(ConfigError, match=match):
+        load_config(str(path))
+
+
+def test_unknown_config_name():
+    with pytest.raises(ConfigError, match=r"config 'configs/tiyn' not found \(looked for"):
+        load_config("configs/tiyn")
