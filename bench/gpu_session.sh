@@ -9,6 +9,7 @@
 #   bash bench/gpu_session.sh train   # a few minutes of configs/synthetic, eval, an overlay
 #   bash bench/gpu_session.sh torch   # the PyTorch baseline of the same nets, vs fps JSON
 #   bash bench/gpu_session.sh learn   # bench/marn_learnability.py variants side by side
+#   bash bench/gpu_session.sh regress # bench/update_regression.py variants side by side
 set -uo pipefail
 OUT=${OUT:-bench/results/gpu}
 mkdir -p "$OUT"
@@ -83,6 +84,25 @@ build_datasets(load_config('configs/tiny'))" 2>&1 | tail -1
     wait
   done
   tar czf "$OUT/learn.tgz" -C "$OUT" learn && rm -r "$OUT/learn"
+  ;;
+regress)
+  # bench/update_regression.py variants side by side on one set of cut tuples (cut once, here);
+  # REGRESS_VARIANTS="name args...;name args..." (update_regression options and overrides)
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  mkdir -p "$OUT/regress"
+  tuples=/tmp/jaxpose-tuples.npz
+  timeout 200 $py bench/update_regression.py --seconds 0 --tuples $tuples \
+    --out "$OUT/regress/cut.json" 2>&1 | grep "tuples in"
+  IFS=';' read -ra variants <<< "${REGRESS_VARIANTS:?name args;name args;...}"
+  for v in "${variants[@]}"; do
+    set -- $v; name=$1; shift
+    timeout $((${REGRESS_SECONDS:-300} + 120)) $py bench/update_regression.py --tuples $tuples \
+      --seconds ${REGRESS_SECONDS:-300} --out "$OUT/regress/$name.json" "$@" \
+      > "$OUT/regress/$name.log" 2>&1 &
+  done
+  wait
+  for v in "${variants[@]}"; do set -- $v; echo "$1: $(tail -2 "$OUT/regress/$1.log" | head -1)"; done
+  tar czf "$OUT/regress.tgz" -C "$OUT" regress && rm -r "$OUT/regress"
   ;;
 torch)
   # eager and torch.compile back to back, fp32 and bf16 autocast; fixed rendered crops

@@ -10,13 +10,18 @@ tuples. It is not the training objective (no L_ref, no flow, a fixed set of pert
 so it says whether and how fast the update can be learned, not whether `train.py` learns it.
 
     python bench/update_regression.py --net marn --lr 3e-4 --rot-weight 0 --seconds 600
-        [--net cnn] [--trans-only] [--batch 16] [--epochs 6] [section.field=value ...]
+        [--net cnn] [--trans-only] [--batch 16] [--epochs 6] [--flow-weight 1]
+        [--tuples cut.npz] [section.field=value ...]
 
 `--net cnn` is a plain 5-layer CNN on the stacked crops (an independent reference net);
 `--rot-weight` weights the rotation term of L_update (`loss.update_rot_weight`); `--trans-only`
-perturbs translation only. Prints, per `--eval-every` steps, L_update of the net over that of
-the identity update (1.0: nothing learned) and the centre-shift error over the target's size,
-for training tuples and validation tuples, and writes JSON.
+perturbs translation only; `--flow-weight` adds L_flow (FlowNetS against the true render -> real
+flow, cut with the tuples) to the objective; `--tuples` keeps the cut tuples in a .npz file
+(read when it exists, so variants of the net train on the same tuples without cutting again;
+the file does not record the config it was cut with). Prints, per `--eval-every` steps, L_update
+of the net over that of the identity update (1.0: nothing learned), the centre-shift error over
+the target's size and FlowNetS's end-point error over that of zero flow, for training tuples
+and validation tuples, and writes JSON.
 """
 
 from __future__ import annotations
@@ -86,6 +91,10 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--seconds", type=float, default=600.0, help="training time budget")
     ap.add_argument("--eval-every", type=int, default=100)
+    ap.add_argument("--flow-weight", type=float, default=0.0, help="weight of L_flow (MARN)")
+    ap.add_argument(
+        "--tuples", default=None, help="cache of the cut tuples (.npz): read if there, else written"
+    )
     ap.add_argument("--out", default=None)
     ap.add_argument("overrides", nargs="*", help="config overrides section.field=value")
     a = ap.parse_args(argv)
@@ -113,21 +122,18 @@ def main(argv=None) -> None:
             meshes.bbox_max[obj_idx],
             cfg,
         )
-        rgb = render(
-            meshes,
-            obj_idx.reshape(n),
-            R0.reshape(n, 3, 3),
-            t0.reshape(n, 3),
-            K_crop,
-            height=p.crop_size,
-            width=p.crop_size,
-            stop_gradient=True,
-        ).rgb
-        target = supervision.ideal_update(
-            R0.reshape(n, 3, 3), t0.reshape(n, 3), R.reshape(n, 3, 3), t.reshape(n, 3), K_crop, zoom
+        R0, t0, R, t = R0.reshape(n, 3, 3), t0.reshape(n, 3), R.reshape(n, 3, 3), t.reshape(n, 3)
+        s = p.crop_size
+        rendered = render(
+            meshes, obj_idx.reshape(n), R0, t0, K_crop, height=s, width=s, stop_gradient=True
+        )
+        gt = render(meshes, obj_idx.reshape(n), R, t, K_crop, height=s, width=s, stop_gradient=True)
+        target = supervision.ideal_update(R0, t0, R, t, K_crop, zoom)
+        target["flow"], target["flow_valid"] = supervision.true_flow(
+            rendered.depth, K_crop, R0, t0, R, t, gt.depth
         )
         valid = ok & batch["obj_valid"].reshape(n)
-        return rgb, real, target, objects.symmetric[obj_idx].reshape(n), valid
+        return rendered.rgb, real, target, objects.symmetric[obj_idx].reshape(n), valid
 
     def tuples(ds, passes: int, augment: bool, seed: int) -> dict[str, np.ndarray]:
         loader = Loader(
@@ -153,7 +159,20 @@ def main(argv=None) -> None:
         return {key: v[keep] for key, v in flat.items()}
 
     t0 = time.perf_counter()
-    train, val = tuples(train_ds, a.epochs, True, 1), tuples(val_ds, 4, False, 2)
+    cache = Path(a.tuples) if a.tuples else None
+    if cache is not None and cache.exists():
+        with np.load(cache) as z:
+            train = {k[6:]: z[k] for k in z.files if k.startswith("train/")}
+            val = {k[4:]: z[k] for k in z.files if k.startswith("val/")}
+    else:
+        train, val = tuples(train_ds, a.epochs, True, 1), tuples(val_ds, 4, False, 2)
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(
+                cache,
+                **{f"train/{k}": v for k, v in train.items()},
+                **{f"val/{k}": v for k, v in val.items()},
+            )
     print(
         f"{len(train['render'])} training / {len(val['render'])} validation tuples in "
         f"{time.perf_counter() - t0:.0f} s",
@@ -170,8 +189,14 @@ def main(argv=None) -> None:
     optimizer = optax.adam(a.lr)
     opt_state = optimizer.init(variables["params"])
 
-    def loss(out, d, rot_weight):
-        return supervision.update_loss(
+    def loss(out, d, rot_weight, flow_weight=0.0):
+        flow = 0.0
+        if flow_weight:
+            ones = jnp.ones(d["sym"].shape, bool)
+            flow = flow_weight * supervision.flow_loss(
+                out["flow"], d["flow"], d["flow_valid"], ones
+            )
+        return flow + supervision.update_loss(
             out,
             {"dq": d["dq"], "dc_px": d["dc_px"], "dz": d["dz"]},
             d["sym"],
@@ -189,7 +214,7 @@ def main(argv=None) -> None:
             out, new = apply_module(
                 net, {**variables, "params": params}, d["render"], d["real"], train=True
             )
-            return loss(out, d, a.rot_weight), new
+            return loss(out, d, a.rot_weight, a.flow_weight), new
 
         (value, new), grads = jax.value_and_grad(f, has_aux=True)(variables["params"])
         updates, opt_state = optimizer.update(grads, opt_state, variables["params"])
@@ -209,14 +234,23 @@ def main(argv=None) -> None:
         }
         dc = jnp.clip(d["dc_px"], -p.max_dc_px, p.max_dc_px)
         dc_err = jnp.mean(jnp.linalg.norm(out["dc_px"] - dc, axis=-1))
+        ones = jnp.ones(d["sym"].shape, bool)
+        flow = out.get("flow")
+        flow_ratio = (
+            jnp.nan
+            if flow is None
+            else supervision.flow_loss(flow, d["flow"], d["flow_valid"], ones)
+            / supervision.flow_loss(jnp.zeros_like(flow), d["flow"], d["flow_valid"], ones)
+        )
         return (
             loss(out, d, 1.0) / loss(identity, d, 1.0),
             dc_err / jnp.mean(jnp.linalg.norm(dc, axis=-1)),
+            flow_ratio,
         )
 
     def score(d, n=256):
         r = errors(variables, {k: v[:n] for k, v in d.items()})
-        return {"update_ratio": float(r[0]), "dc_ratio": float(r[1])}
+        return {"update_ratio": float(r[0]), "dc_ratio": float(r[1]), "flow_ratio": float(r[2])}
 
     out_path = Path(a.out or f"bench/results/update_regression_{a.net}.json")
     meta = {
@@ -228,7 +262,10 @@ def main(argv=None) -> None:
     }
     rows, window = [], []
     rng = np.random.default_rng(0)
-    print(f"{'step':>6} {'s':>5} {'loss':>7} | train: L_upd ratio, dc ratio | val: L_upd, dc")
+    print(
+        f"{'step':>6} {'s':>5} {'loss':>7} | train: L_upd ratio, dc ratio, EPE ratio | "
+        "val: L_upd, dc, EPE"
+    )
     t0 = time.perf_counter()
     for i in range(a.steps + 1):
         if i % a.eval_every == 0 or time.perf_counter() - t0 > a.seconds:
@@ -244,8 +281,8 @@ def main(argv=None) -> None:
             tr, va = row["train"], row["val"]
             print(
                 f"{i:>6} {row['s']:>5.0f} {row['loss'] or float('nan'):>7.3f} | "
-                f"{tr['update_ratio']:.3f} {tr['dc_ratio']:.3f} | "
-                f"{va['update_ratio']:.3f} {va['dc_ratio']:.3f}",
+                f"{tr['update_ratio']:.3f} {tr['dc_ratio']:.3f} {tr['flow_ratio']:.3f} | "
+                f"{va['update_ratio']:.3f} {va['dc_ratio']:.3f} {va['flow_ratio']:.3f}",
                 flush=True,
             )
             out_path.parent.mkdir(parents=True, exist_ok=True)

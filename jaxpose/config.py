@@ -30,6 +30,8 @@ class ModelConfig:
     ppn_width: float = 1.0
     marn_width: float = 1.0
     marn_pose_width: float = 0.0  # width of MARN's residual pose block alone (0: marn_width)
+    marn_flow_width: float = 0.0  # width of MARN's FlowNetS alone (0: marn_width)
+    flownet_batch_norm: bool = False  # FlowNetS-BN layout (BatchNorm after each encoder conv)
     d_em: int = 32  # per-pixel embedding channels of the ResNet18 branch
     num_attention_maps: int = 8  # N; (d_em + 2) N = 272 channels into the pose block
     variant: int = 4  # MARN ablation variant 1-4 (paper, Sec. ablation); 4 = production
@@ -288,8 +290,11 @@ def validate(cfg: Config) -> Config:
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
     m = cfg.model
-    if min(m.ppn_width, m.marn_width) <= 0 or m.marn_pose_width < 0:
-        raise ConfigError("model.*_width must be > 0 (model.marn_pose_width: >= 0, 0 = marn_width)")
+    if min(m.ppn_width, m.marn_width) <= 0 or min(m.marn_pose_width, m.marn_flow_width) < 0:
+        raise ConfigError(
+            "model.*_width must be > 0 (model.marn_pose_width: >= 0, model.marn_flow_width: "
+            ">= 0; 0 = marn_width)"
+        )
     return cfg
 
 

@@ -86,6 +86,8 @@ class PoseModel:
         return MARN(
             width=m.marn_width,
             pose_width=m.marn_pose_width or None,
+            flow_width=m.marn_flow_width or None,
+            flownet_batch_norm=m.flownet_batch_norm,
             d_em=m.d_em,
             num_attention_maps=m.num_attention_maps,
             variant=m.variant,

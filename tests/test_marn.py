@@ -97,6 +97,19 @@ def test_pose_width_sizes_the_pose_block_alone():
     )
 
 
+def test_flow_width_sizes_flownet_alone():
+    x = jax.ShapeDtypeStruct((B, 64, 64, 3), jnp.float32)
+    narrow = jax.eval_shape(MARN(width=WIDTH).init, _key(), x, x)["params"]
+    wide = jax.eval_shape(MARN(width=WIDTH, flow_width=0.25).init, _key(), x, x)["params"]
+    assert narrow["flownet"]["conv1"]["kernel"].shape == (7, 7, 6, 4)
+    assert wide["flownet"]["conv1"]["kernel"].shape == (7, 7, 6, 16)
+    assert wide["flownet"]["conv6_1"]["kernel"].shape == (3, 3, 256, 256)
+    shapes = lambda p: jax.tree_util.tree_map(
+        lambda a: a.shape, {k: p[k] for k in p if k != "flownet"}
+    )  # noqa: E731
+    assert shapes(narrow) == shapes(wide)
+
+
 def test_bad_inputs_raise():
     x = jnp.zeros((1, 48, 64, 3))
     with pytest.raises(ValueError, match="divisible by 64"):

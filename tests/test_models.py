@@ -77,6 +77,21 @@ def test_flownet_shapes(batch_norm):
         assert flow_train.shape == flow.shape
 
 
+def test_flownet_batch_norm_mask_keeps_padded_samples_out_of_statistics():
+    net = FlowNetS(width=1 / 16, batch_norm=True)
+    x_r, x_im = _images(3, 64, 64, 1), _images(3, 64, 64, 2)
+    variables = _init(net, x_r, x_im)
+    # sample 2 is padding: with the mask, the statistics equal those of samples 0 and 1 alone
+    fn = functools.partial(net.apply, train=True, mutable=["batch_stats"])
+    _, masked = jax.jit(fn)(variables, x_r, x_im, mask=jnp.array([True, True, False]))
+    _, alone = jax.jit(fn)(variables, x_r[:2], x_im[:2])
+    _, full = jax.jit(fn)(variables, x_r, x_im)
+    for layer in ("conv1_bn", "conv6_1_bn"):
+        got = masked["batch_stats"][layer]["mean"]
+        np.testing.assert_allclose(got, alone["batch_stats"][layer]["mean"], rtol=1e-4, atol=1e-6)
+        assert not np.allclose(got, full["batch_stats"][layer]["mean"], rtol=1e-4, atol=1e-6)
+
+
 def test_darknet_backbone_and_ppn_shapes():
     x = _images(2, 96, 64)
     make = lambda dt: PPN(num_classes=3, width=1 / 32, dtype=dt, depth_prior_m=0.8)

@@ -91,7 +91,8 @@ def _deconv(features: int, dtype: Dtype, name: str) -> nn.ConvTranspose:
 class FlowNetS(nn.Module):
     """Optical flow from the rendered crop to the real crop.
 
-    x_render, x_image: (B, H, W, 3) float RGB in [0, 1], same shape.
+    x_render, x_image: (B, H, W, 3) float RGB in [0, 1], same shape; mask (B,) bool: the
+    samples that count in the batch statistics (`batch_norm=True`, training mode).
     Returns flow_r_to_im (B, H, W, 2) float32, (dx, dy) in pixels of the input resolution.
     `width` scales all channel counts except the 2 flow channels.
     """
@@ -102,7 +103,13 @@ class FlowNetS(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x_render: jax.Array, x_image: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(
+        self,
+        x_render: jax.Array,
+        x_image: jax.Array,
+        train: bool = False,
+        mask: jax.Array | None = None,
+    ) -> jax.Array:
         check_images(x_render, "FlowNetS input x_render")
         check_images(x_image, "FlowNetS input x_image")
         if x_render.shape != x_image.shape:
@@ -131,7 +138,7 @@ class FlowNetS(nn.Module):
                     momentum=BN_MOMENTUM,
                     dtype=self.dtype,
                     name=f"{name}_bn",
-                )(x)
+                )(x, mask)
             x = _leaky(x)
             outs[name] = x
 

@@ -34,6 +34,9 @@ Choices the paper leaves open (all fields):
   64-unit FC) began to learn (bench/NOTES.md, 2026-12-17). Floors for tiny widths were tried
   and not kept: they changed the finite-difference agreement of the gradient into PPN
   (tests/test_train.py) in a way not yet understood.
+- FlowNetS's own width (``flow_width``, config ``model.marn_flow_width``) and its BatchNorm
+  layout (``flownet_batch_norm``, ``model.flownet_batch_norm``; padded instances are kept out of
+  its statistics as out of the embedding's).
 - The flatten + FC ties the parameter shapes to the crop size: init and apply with the same H x W.
 
 Ablation variants (``variant``, paper's table):
@@ -151,6 +154,7 @@ class MARN(nn.Module):
     flow_feature_scale: float = 1.0 / 20.0
     flownet_batch_norm: bool = False  # FlowNetS-BN layout (checkpoints exist with and without)
     pose_width: float | None = None  # the pose block's own width (None: `width`)
+    flow_width: float | None = None  # FlowNetS's own width (None: `width`)
 
     def _check_inputs(self, render: jnp.ndarray, image: jnp.ndarray) -> None:
         if self.variant not in (1, 2, 3, 4):
@@ -187,12 +191,12 @@ class MARN(nn.Module):
             x = jnp.concatenate([F_im, F_r], axis=-1)
         else:
             flownet = FlowNetS(
-                width=self.width,
+                width=self.width if self.flow_width is None else self.flow_width,
                 batch_norm=self.flownet_batch_norm,
                 dtype=self.dtype,
                 name="flownet",
             )
-            flow = flownet(render, image, train=train).astype(jnp.float32)
+            flow = flownet(render, image, train=train, mask=mask).astype(jnp.float32)
             F_w = warp(F_r, flow)
             F_im_plus = jnp.concatenate(
                 [F_im, (flow * self.flow_feature_scale).astype(F_im.dtype)], axis=-1
