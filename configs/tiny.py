@@ -3,10 +3,10 @@
     python -m jaxpose.train --config configs/tiny --workdir runs/tiny
 
 Generates `data/synthetic_tiny_240` (10 training scenes x 24 images, 2 held-out scenes,
-240 x 320) and trains tiny PPN + MARN (1/16 of the channels, 64 x 64 zoom-in crops, 1,000
-model points) for 150 steps, then evaluates on the held-out scenes: a few minutes on 2 CPU
-cores. It proves the loop, not the method: such a short run neither detects nor refines yet
-(bench/NOTES.md, "Does MARN learn to refine?").
+240 x 320) and trains tiny PPN + MARN (1/16 of the channels, MARN's pose block at 1/4 and an
+8-channel embedding, 64 x 64 zoom-in crops, 1,000 model points) for 150 steps, then evaluates
+on the held-out scenes: a few minutes on 2 CPU cores. It proves the loop, not the method: such
+a short run neither detects nor refines yet (bench/NOTES.md, "Does MARN learn to refine?").
 
 Beyond the paper, for nets from random weights: zoom-in crops (objects fill the crop whatever
 their size), L_update (MARN's outputs supervised by the ideal update) and L_flow (FlowNetS
@@ -14,7 +14,11 @@ supervised by the true render -> real flow), kappa = 0 (the paper's kappa L_orth
 gamma L_ref at init and drives the attention maps to one-hot; measured in issue 13), L_update
 without its rotation term and Adam at 3e-4 (on precomputed crops, with the rotation term or at
 1e-3 a net from scratch learns nothing on held-out crops; without it, at 3e-4, it learns the
-centre shift and depth: bench/NOTES.md, 2026-12-17).
+centre shift and depth: bench/NOTES.md, 2026-12-17). MARN's pose block at 1/4 width (at 1/16,
+272 -> 8 -> 2 -> 8 channels, it stays at the identity update) and d_em = 8 (the attention
+product and the pose block's first conv are most of a step at d_em = 32; at 8 a step costs
+about 0.4x and learns about as fast per step): with both, MARN's held-out L_ref ratio leaves
+1.0 within 1,000 steps of bench/marn_learnability.py (bench/NOTES.md, 2026-12-17, second).
 """
 
 from jaxpose.config import Config, override
@@ -26,6 +30,8 @@ def get_config() -> Config:
         **{
             "model.ppn_width": 1 / 16,
             "model.marn_width": 1 / 16,
+            "model.marn_pose_width": 1 / 4,
+            "model.d_em": 8,
             "data.root": "data/synthetic_tiny_240",
             "data.image_height": 240,
             "data.image_width": 320,

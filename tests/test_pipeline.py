@@ -100,8 +100,9 @@ def _refine_loss(model, objects, images, K, obj_idx, R_gt, t_gt, marn_vars, R0, 
 def test_refinement_gradient_matches_finite_differences(setup):
     """d L_ref / d (initial translation) through render, crop and MARN vs central differences.
 
-    The render's share of the gradient is checked to be large enough (10-25 % here, measured
-    against `pipeline.stop_gradient_render`) that a missing render gradient fails the test.
+    The render's share of the gradient is checked to be large enough (7-10 % of each component
+    here, measured against `pipeline.stop_gradient_render`) that a missing render gradient fails
+    the test.
     """
     cfg, ds, objects, model, variables, images = setup
     sample = ds[0]
@@ -123,14 +124,18 @@ def test_refinement_gradient_matches_finite_differences(setup):
         cfg=override(cfg, **{"pipeline.stop_gradient_render": True}), num_classes=model.num_classes
     )
     g_stop = np.asarray(jax.grad(loss_of(no_render))(t0)).ravel()
-    assert np.all(np.isfinite(g)) and np.abs(g - g_stop).min() > 0.05 * np.abs(g).max()
-    # Steps of 1e-4 m move the object ~0.01 px here; larger ones cross the jumps of the raster
-    # inside the silhouette (creases of flat-shaded meshes), which antialiasing does not smooth.
-    h = 1e-4
-    for axis in range(3):
-        e = jnp.zeros_like(t0).at[..., axis].set(h)
-        fd = (loss(t0 + e) - loss(t0 - e)) / (2 * h)
-        np.testing.assert_allclose(g[axis], float(fd), rtol=0.05, atol=2e-3)
+    # the render's share per axis (here 10 %, 7 %, 8 % of each component): a missing render
+    # gradient gives g == g_stop
+    assert np.all(np.isfinite(g)) and np.all(np.abs(g - g_stop) > 0.05 * np.abs(g))
+    # Steps of 1e-5 m move the object ~0.001 px here; larger ones can cross the jumps of the
+    # raster inside the silhouette (creases of flat-shaded meshes), which antialiasing does not
+    # smooth: with configs/tiny's pose block at 1/4 width, h = 1e-4 gave 2.61, 2.19, 0.82
+    # against the analytic 2.38, 2.40, 0.74 (1e-5: 2.36, 2.37, 0.75; 3e-5: 2.37, 2.33, 0.75)
+    for h in (1e-5, 3e-5):
+        for axis in range(3):
+            e = jnp.zeros_like(t0).at[..., axis].set(h)
+            fd = (loss(t0 + e) - loss(t0 - e)) / (2 * h)
+            np.testing.assert_allclose(g[axis], float(fd), rtol=0.05, atol=2e-3)
 
 
 def test_render_at_ground_truth_overlays_the_real_crop(setup):

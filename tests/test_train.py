@@ -159,12 +159,16 @@ def test_ref_loss_gradient_reaches_ppn_and_matches_finite_differences(step_setup
     analytic = sum(
         float(jnp.vdot(grad[h]["out"]["bias"], direction[h]["out"]["bias"])) for h in heads
     )
-    h = 1e-4  # moves the poses by ~1e-4 m / rad: below the raster's jumps (test_pipeline)
-    plus = jax.tree.map(lambda p, d: p + h * d, params, direction)
-    minus = jax.tree.map(lambda p, d: p - h * d, params, direction)
-    fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
-    print(f"directional derivative: analytic {analytic:.6g}, central differences {fd:.6g}")
-    np.testing.assert_allclose(analytic, fd, rtol=0.05, atol=1e-4)
+    # steps that move the poses by ~1e-5 m / rad: a larger step can straddle a jump of the
+    # raster (a pixel changing triangle). With configs/tiny's pose block at 1/4 width, central
+    # differences at h = 1e-5, 3e-5, 1e-4, 3e-4, 1e-3 gave -0.663, -0.659, -0.719, -0.737,
+    # -0.668 against the analytic -0.665; float32 rounding stays ~0.1 % at 1e-5
+    for h in (1e-5, 3e-5):
+        plus = jax.tree.map(lambda p, d: p + h * d, params, direction)
+        minus = jax.tree.map(lambda p, d: p - h * d, params, direction)
+        fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
+        print(f"h {h:g}: directional derivative analytic {analytic:.6g}, central {fd:.6g}")
+        np.testing.assert_allclose(analytic, fd, rtol=0.05, atol=1e-4)
 
 
 def test_ppn_poses_enter_marn_training_only_within_the_perturbation_range():
