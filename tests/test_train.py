@@ -164,8 +164,8 @@ def test_ref_loss_gradient_reaches_ppn_and_matches_finite_differences(step_setup
     # differences at h = 1e-5, 3e-5, 1e-4, 3e-4, 1e-3 gave -0.663, -0.659, -0.719, -0.737,
     # -0.668 against the analytic -0.665; float32 rounding stays ~0.1 % at 1e-5
     for h in (1e-5, 3e-5):
-        plus = jax.tree.map(lambda p, d: p + h * d, params, direction)
-        minus = jax.tree.map(lambda p, d: p - h * d, params, direction)
+        plus = jax.tree.map(lambda p, d, h=h: p + h * d, params, direction)
+        minus = jax.tree.map(lambda p, d, h=h: p - h * d, params, direction)
         fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
         print(f"h {h:g}: directional derivative analytic {analytic:.6g}, central {fd:.6g}")
         np.testing.assert_allclose(analytic, fd, rtol=0.05, atol=1e-4)
