@@ -43,18 +43,11 @@ from jaxpose.config import load_config, to_dict
 from jaxpose.data.bop import hold_out_scenes
 from jaxpose.data.datasets import build_datasets, make_augment
 from jaxpose.data.loader import Loader
+from jaxpose.models.common import apply_module
 from jaxpose.objective import device_batch, training_perturbation
 from jaxpose.objects import ObjectSet
 from jaxpose.pipeline import MAX_DZ_LOG, PoseModel, real_crops
 from renderers import render
-
-
-def apply_module(net, variables, render, real, train: bool):
-    """(outputs, variables with the batch statistics of this call in training mode)."""
-    if not train:
-        return net.apply(variables, render, real, train=False), variables
-    out, updates = net.apply(variables, render, real, train=True, mutable=["batch_stats"])
-    return out, {**variables, **updates}
 
 
 class PlainCNN(nn.Module):
