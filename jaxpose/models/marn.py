@@ -32,8 +32,9 @@ Choices the paper leaves open (all fields):
   is set: at 1/16 width 272 -> 8 -> 2 -> 8 channels and a 16-unit FC, which on precomputed
   crops did not move off the identity in 150 steps where a 1/4-width pose block (32 -> 8 -> 8,
   64-unit FC) began to learn (bench/NOTES.md, 2026-12-17). Floors for tiny widths were tried
-  and not kept: they changed the finite-difference agreement of the gradient into PPN
-  (tests/test_train.py) in a way not yet understood.
+  and not kept; the finite-difference disagreement they seemed to cause in tests/test_train.py
+  was its step (1e-4 straddles raster jumps once the pose block weighs the crop more; at 1e-5
+  the gradient agrees within 0.3 %, with configs/tiny's 1/4-width pose block).
 - FlowNetS's own width (``flow_width``, config ``model.marn_flow_width``) and its BatchNorm
   layout (``flownet_batch_norm``, ``model.flownet_batch_norm``; padded instances are kept out of
   its statistics as out of the embedding's).
