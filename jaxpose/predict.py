@@ -647,5 +647,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     return record
 
 
+def cli() -> None:
+    """The `jaxpose-predict` console script: `main` without its return value, which the
+    script's wrapper would hand to sys.exit (printed, exit status 1)."""
+    main()
+
+
 if __name__ == "__main__":
     main()

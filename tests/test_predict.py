@@ -450,3 +450,20 @@ def test_predict_reads_other_image_formats_as_rgb8(tmp_path, write):
     write(tmp_path / "x.png", im)
     rgb = predict.read_image(tmp_path / "x.png")
     assert rgb.shape == (*TINY_HW, 3) and rgb.dtype == np.uint8
+
+
+def test_every_console_script_returns_none():
+    """setuptools' wrapper does sys.exit(entry()): an entry point that returns a value (a dict,
+    a list of runs) prints it and exits with status 1 after a successful run."""
+    import importlib
+    import inspect
+    import tomllib
+    from pathlib import Path
+
+    pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    scripts = tomllib.loads(pyproject.read_text())["project"]["scripts"]
+    assert "jaxpose-predict" in scripts
+    for name, target in scripts.items():
+        module, func = target.split(":")
+        fn = getattr(importlib.import_module(module), func)
+        assert inspect.signature(fn).return_annotation in (None, "None"), (name, target)
