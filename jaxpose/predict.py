@@ -41,6 +41,7 @@ import numpy as np
 
 from jaxpose import geometry
 from jaxpose.checkpoints import load_trained
+from jaxpose.data.bop import image_file_problem
 from jaxpose.objects import ObjectSet
 from jaxpose.pipeline import PoseModel, StepRecord, check_intrinsics, jitted_estimator
 
@@ -63,7 +64,11 @@ def read_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"image {path} does not exist")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    data = path.read_bytes()
+    problem = image_file_problem(data)
+    if problem is not None:
+        raise ValueError(f"cannot read image {path}: {problem}")
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"cannot read image {path}: not an image file OpenCV can decode")
     return np.ascontiguousarray(bgr[..., ::-1])

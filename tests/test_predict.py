@@ -93,6 +93,17 @@ def test_read_image_errors_name_the_file(tmp_path):
     rgb[..., 0] = 200  # red in RGB
     predict.write_image(tmp_path / "ok.png", rgb)
     np.testing.assert_array_equal(predict.read_image(tmp_path / "ok.png"), rgb)
+    # a JPEG cut to 60 %: OpenCV alone decodes the part it has (the rest grey); ours refuses it
+    import cv2
+
+    noisy = np.random.default_rng(0).integers(0, 256, (64, 80, 3), dtype=np.uint8)
+    cut = tmp_path / "cut.jpg"
+    assert cv2.imwrite(str(cut), noisy)
+    assert predict.read_image(cut).shape == (64, 80, 3)
+    cut.write_bytes(cut.read_bytes()[: int(0.6 * cut.stat().st_size)])
+    assert cv2.imread(str(cut)) is not None
+    with pytest.raises(ValueError, match="cannot read image .*cut.jpg: truncated"):
+        predict.read_image(cut)
 
 
 def test_load_ground_truth_list_and_scene_file_mm_to_m(tmp_path):

@@ -377,6 +377,16 @@ def _png_problem(data: bytes) -> str | None:
     return "truncated: no IEND chunk"
 
 
+def image_file_problem(data: bytes) -> str | None:
+    """Why the bytes of a JPEG / PNG file cannot be decoded whole (truncated, corrupt), or None;
+    None for other formats, which OpenCV judges when it decodes them."""
+    if data.startswith(_JPEG_SOI):
+        return _jpeg_problem(data)
+    if data.startswith(_PNG_SIGNATURE):
+        return _png_problem(data)
+    return None
+
+
 def _read_image(path: Path, flags: int, where: str, alt: str = "") -> np.ndarray:
     """Decodes an image file, refusing truncated or damaged JPEG / PNG files (`_jpeg_problem`,
     `_png_problem`) instead of returning the part that decodes. Other formats: as OpenCV reads
@@ -384,11 +394,7 @@ def _read_image(path: Path, flags: int, where: str, alt: str = "") -> np.ndarray
     if not path.is_file():
         raise FileNotFoundError(f"missing image {path}{alt}{where}")
     data = path.read_bytes()
-    problem = None
-    if data.startswith(_JPEG_SOI):
-        problem = _jpeg_problem(data)
-    elif data.startswith(_PNG_SIGNATURE):
-        problem = _png_problem(data)
+    problem = image_file_problem(data)
     if problem is not None:
         raise BopFormatError(f"{path}: {problem}, cannot decode image{where}")
     im = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
