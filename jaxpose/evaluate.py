@@ -6,8 +6,8 @@
     python -m jaxpose.evaluate --checkpoint runs/tiny --init perturbed-gt   # MARN alone
 
 Each evaluation writes its own folder, `CHECKPOINT/eval/<init>_it<T>` (e.g. `eval/ppn_it2`,
-`eval/perturbed-gt_it4`) unless --out names one, so a second evaluation does not replace the
-first; `python -m jaxpose.plots --run CHECKPOINT` draws every one it finds there.
+`eval/perturbed-gt_it4`; `_<split>` and `_step<N>` are added where --split / --step name
+them) unless --out names one, so a second evaluation does not replace the first; `python -m jaxpose.plots --run CHECKPOINT` draws every one it finds there.
 
 `evaluate_dataset` runs the estimator over a BOP split and scores PPN alone (stage 0) and the
 pose after each refinement iteration (stages 1..T). Matching follows the BOP convention: for
@@ -561,11 +561,23 @@ def write_outputs(runs: Sequence[RunResult], out: Path, all_stages: bool = False
 # ----------------------------------------------------------------------------- CLI
 
 
-def default_out(checkpoint: str | Path, init: str, runs: Sequence[RunResult]) -> Path:
-    """CHECKPOINT/eval/<init>_it<T>: one folder per kind of evaluation (T: the iterations run,
-    the config's unless --iterations says otherwise), so `--init perturbed-gt` and `--init ppn`
-    do not overwrite each other."""
-    return Path(checkpoint) / "eval" / f"{init}_it{len(runs[0].result['stages']) - 1}"
+def default_out(
+    checkpoint: str | Path,
+    init: str,
+    runs: Sequence[RunResult],
+    split: str | None = None,
+    step: int | None = None,
+) -> Path:
+    """CHECKPOINT/eval/<init>_it<T>[_<split>][_step<N>]: one folder per kind of evaluation (T:
+    the iterations run, the config's unless --iterations says otherwise; the split and the step
+    only where --split / --step name them), so `--init perturbed-gt` and `--init ppn`, or two
+    splits or steps, do not overwrite each other."""
+    name = f"{init}_it{len(runs[0].result['stages']) - 1}"
+    if split:
+        name += f"_{split}"
+    if step is not None:
+        name += f"_step{step}"
+    return Path(checkpoint) / "eval" / name
 
 
 def eval_dataset_for(cfg: Any, test_ds: Any, args: argparse.Namespace) -> Any:
@@ -608,7 +620,8 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.ArgumentParser, arg
     p.add_argument("--perturb-seed", type=int, default=0, help="seed of --init perturbed-gt")
     p.add_argument("--max-images", type=int, default=None, help="at most this many (spread)")
     p.add_argument("--out", default=None, help="output folder (default "
-                   "CHECKPOINT/eval/<init>_it<iterations>, e.g. eval/ppn_it2)")  # fmt: skip
+                   "CHECKPOINT/eval/<init>_it<iterations>[_<split>][_step<N>], "
+                   "e.g. eval/ppn_it2)")  # fmt: skip
     p.add_argument("--all-stages", action="store_true", help="a BOP CSV for every stage")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
@@ -664,7 +677,11 @@ def main(argv: Sequence[str] | None = None) -> list[RunResult]:
     if len(runs) > 1:
         print("\n== ablation (last iteration)\n")
         print(render_ablation(runs))
-    out = Path(args.out) if args.out else default_out(args.checkpoint[0], args.init, runs)
+    out = (
+        Path(args.out)
+        if args.out
+        else default_out(args.checkpoint[0], args.init, runs, args.split, args.step)
+    )
     paths = write_outputs(runs, out, all_stages=args.all_stages)
     print("\nwrote " + ", ".join(str(p) for p in paths))
     return runs

@@ -480,3 +480,15 @@ def test_evaluate_cli_bad_dataset_arguments(tiny_run, capsys, argv, match):
     err = cli_error(capsys, evaluate.main, ["--checkpoint", str(tiny_run), "--no-progress", *argv])
     assert f"--checkpoint {tiny_run}" in err
     assert re.search(match, err), err
+
+
+def test_default_out_names_split_and_step_only_when_given():
+    """Evaluations of one run that differ in --init, --iterations, --split or --step write to
+    different folders; the plain one keeps its name."""
+    run = evaluate.RunResult("a", "/r", 7, None, "bop", "test", {"stages": ["PPN", "iter 1"]})
+    out = lambda *a: evaluate.default_out("/r", *a).relative_to("/r").as_posix()  # noqa: E731
+    assert out("ppn", [run]) == "eval/ppn_it1"
+    assert out("perturbed-gt", [run]) == "eval/perturbed-gt_it1"
+    assert out("ppn", [run], "val") == "eval/ppn_it1_val"
+    assert out("ppn", [run], None, 50) == "eval/ppn_it1_step50"
+    assert out("ppn", [run], "train", 0) == "eval/ppn_it1_train_step0"
