@@ -7,7 +7,8 @@
 
 Each evaluation writes its own folder, `CHECKPOINT/eval/<init>_it<T>` (e.g. `eval/ppn_it2`,
 `eval/perturbed-gt_it4`; `_<split>` and `_step<N>` are added where --split / --step name
-them) unless --out names one, so a second evaluation does not replace the first; `python -m jaxpose.plots --run CHECKPOINT` draws every one it finds there.
+them) unless --out names one, so a second evaluation does not replace the first;
+`python -m jaxpose.plots --run CHECKPOINT` draws every one it finds there.
 
 `evaluate_dataset` runs the estimator over a BOP split and scores PPN alone (stage 0) and the
 pose after each refinement iteration (stages 1..T). Matching follows the BOP convention: for
