@@ -91,7 +91,7 @@ regress)
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   mkdir -p "$OUT/regress"
   tuples=/tmp/jaxpose-tuples.npz
-  timeout 200 $py bench/update_regression.py --seconds 0 --tuples $tuples \
+  timeout 200 $py bench/update_regression.py --seconds 0 --epochs ${REGRESS_EPOCHS:-6} --tuples $tuples \
     --out "$OUT/regress/cut.json" 2>&1 | grep "tuples in"
   IFS=';' read -ra variants <<< "${REGRESS_VARIANTS:?name args;name args;...}"
   for v in "${variants[@]}"; do
