@@ -301,6 +301,9 @@ def test_truncated_rgb_is_an_error_naming_the_file(dataset_dir, ext):
     path.write_bytes(whole[: int(0.6 * len(whole))])
     with pytest.raises(bop.BopFormatError, match=rf"000000\.{ext}: truncated.*scene 0 image 0"):
         ds[0]
+    path.write_bytes(b"")  # OpenCV's imdecode raises its own error on an empty buffer
+    with pytest.raises(bop.BopFormatError, match=rf"000000\.{ext}: empty file, cannot decode"):
+        ds[0]
     assert ds[1].im_id == 3  # other images are unaffected
 
 

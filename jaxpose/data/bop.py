@@ -380,6 +380,8 @@ def _png_problem(data: bytes) -> str | None:
 def image_file_problem(data: bytes) -> str | None:
     """Why the bytes of a JPEG / PNG file cannot be decoded whole (truncated, corrupt), or None;
     None for other formats, which OpenCV judges when it decodes them."""
+    if not data:
+        return "empty file"
     if data.startswith(_JPEG_SOI):
         return _jpeg_problem(data)
     if data.startswith(_PNG_SIGNATURE):
