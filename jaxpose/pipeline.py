@@ -280,6 +280,11 @@ def refine_step(
     real, K_crop, in_view = real_crops(
         images, K, R, t, meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx], model.cfg
     )
+    # non-finite image pixels (a damaged frame) would turn MARN's outputs and attention maps
+    # into NaN: they enter as 0 and the instance is marked invalid
+    finite = jnp.isfinite(real)
+    in_view = in_view & jnp.all(finite, axis=(1, 2, 3))
+    real = jnp.where(finite, real, 0.0)
     K_inst = jnp.broadcast_to(K[:, None], (b, d, 3, 3)).reshape(n, 3, 3)
     scale = K_crop[:, 0, 0] / K_inst[:, 0, 0]
     image = render(
