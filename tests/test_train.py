@@ -232,13 +232,14 @@ def test_marn_overfits_one_batch(step_setup):
     assert float(jax.jit(l_ref)(params)) < first / 3
 
 
-# 4 simulated devices on a 2-core machine: one device's thread can wait minutes for a core
-# while the others sit in a collective, so the CPU collectives' 40 s default timeouts (after
-# which XLA aborts the process) are raised well past any plausible stall.
+# 2 simulated devices, no more than CI's cores: with 4 on 2 cores, the devices that reached a
+# collective held the threads the others needed to reach it, and the step deadlocked (CI,
+# 2026-12-17). A device's thread can still wait minutes for a core, so the CPU collectives'
+# 40 s default timeouts (after which XLA aborts the process) are raised past any such stall.
 SHARDING_XLA_FLAGS = (
-    "--xla_force_host_platform_device_count=4"
-    " --xla_cpu_collective_timeout_seconds=900"
-    " --xla_cpu_collective_call_terminate_timeout_seconds=900"
+    "--xla_force_host_platform_device_count=2"
+    " --xla_cpu_collective_timeout_seconds=300"
+    " --xla_cpu_collective_call_terminate_timeout_seconds=300"
 )
 
 SHARDING_SCRIPT = textwrap.dedent(
@@ -289,14 +290,14 @@ def test_sharded_step_matches_one_device(tiny_dataset_root):
         env=subprocess_env(XLA_FLAGS=SHARDING_XLA_FLAGS),
         capture_output=True,
         text=True,
-        timeout=900,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
     res = json.loads(line[len("RESULT ") :])
-    assert set(res) == {"1", "4"}
+    assert set(res) == {"1", "2"}
     for k in res["1"]:
-        np.testing.assert_allclose(res["4"][k], res["1"][k], rtol=2e-4, err_msg=k)
+        np.testing.assert_allclose(res["2"][k], res["1"][k], rtol=2e-4, err_msg=k)
 
 
 def _train_cmd(root, workdir, steps, resume=False):
