@@ -32,6 +32,7 @@ from flax import struct
 from jaxpose import crops, decode, geometry
 from jaxpose.config import Config
 from jaxpose.decode import PPN_INPUT
+from jaxpose.fit import Observation, fit_pose
 from jaxpose.models.common import apply_module
 from jaxpose.models.marn import MARN
 from jaxpose.models.ppn import PPN
@@ -506,25 +507,91 @@ def check_camera(camera: Any) -> tuple[np.ndarray, int | None, int | None]:
     return check_intrinsics(K, "camera"), height, width
 
 
+def fit_detections(
+    objects: ObjectSet,
+    images: jax.Array,
+    K: jax.Array,
+    poses: Poses,
+    steps: int,
+    options: dict[str, Any] | None = None,
+    depth: jax.Array | None = None,
+) -> Poses:
+    """`jaxpose.fit_pose` of every detection against its own image, after refinement.
+
+    images (B, H, W, 3) float32 [0, 1], K (B, 3, 3), depth (B, H, W) metres (0: unknown) or
+    None. `options` are fit_pose's keyword arguments (weights, learning_rate, crop_size, zoom,
+    ...); the default weights are {"depth": 1.0}: without a mask, observed depth (background
+    included, as an RGB-D camera sees it) is what pins the pose: on tests/test_fit.py's scenes
+    with a wall behind the objects (50 steps, 10 scenes of 6 objects) it took the mean
+    translation error per scene from 9-12 % to 0.8-1.2 % of the diameter, where the RGB term
+    against the image alone made it 2-3x worse (compared inside the render's own silhouette,
+    the image lets the silhouette slide or shrink onto any patch of matching colour; a
+    two-region colour term did no better on those scenes, whose objects and background share
+    their mean colour: bench/NOTES.md).
+    R, t become the fitted poses where both the detection and the fit are valid, and stay
+    MARN's elsewhere; R_iters, t_iters keep PPN's and MARN's stages.
+    """
+    options = {"weights": {"depth": 1.0}, **(options or {})}
+
+    def one(image, depth_b, K_b, obj_idx, R, t, valid):
+        obs = Observation(image=image, depth=depth_b)
+        fit = fit_pose(objects, obj_idx, R, t, K_b, obs, steps=steps, **options)
+        ok = fit.valid & valid
+        return jnp.where(ok[:, None, None], fit.R, R), jnp.where(ok[:, None], fit.t, t)
+
+    R, t = jax.vmap(one)(images, depth, K, poses.obj_idx, poses.R, poses.t, poses.valid)
+    return poses.replace(R=R, t=t)
+
+
 @functools.cache
 def jitted_estimator(
-    model: PoseModel, iterations: int, with_records: bool = False
+    model: PoseModel,
+    iterations: int,
+    with_records: bool = False,
+    fit_steps: int = 0,
+    fit_options: tuple[tuple[str, Any], ...] = (),
 ) -> Callable[..., Any]:
-    """`(variables, objects, K (3, 3) or (B, 3, 3), images) -> Poses`, jitted once per model
-    (with_records: `-> (Poses, StepRecord)`, as `estimate_with_records`).
+    """`(variables, objects, K (3, 3) or (B, 3, 3), images[, depth]) -> Poses`, jitted once per
+    model (with_records: `-> (Poses, StepRecord)`, as `estimate_with_records`). fit_steps > 0
+    runs `fit_detections` for that many steps after the refinement, with fit_options (fit_pose's
+    keyword arguments as sorted (name, value) pairs, hashable) and depth (B, H, W) or None.
 
-    Cached on the (hashable, static) model and iteration count, so estimators made for new
-    variables or cameras reuse the compiled function.
+    Cached on the (hashable, static) model, iteration count and fit settings, so estimators
+    made for new variables or cameras reuse the compiled function.
     """
     estimate = estimate_with_records if with_records else estimate_poses
+    options = {k: (dict(v) if k == "weights" else v) for k, v in fit_options}
 
     @jax.jit
-    def run(variables, objects, K, images):
+    def run(variables, objects, K, images, depth=None):
         images = _as_float_images(images)
         K_b = jnp.broadcast_to(K, (images.shape[0], 3, 3))
-        return estimate(model, variables, objects, images, K_b, iterations)
+        out = estimate(model, variables, objects, images, K_b, iterations)
+        if not fit_steps:
+            return out
+        poses, records = out if with_records else (out, None)
+        poses = fit_detections(objects, images, K_b, poses, fit_steps, options, depth)
+        return (poses, records) if with_records else poses
 
     return run
+
+
+def _hashable_fit_options(fit_options: dict[str, Any] | None) -> tuple[tuple[str, Any], ...]:
+    """fit_pose's keyword arguments as sorted pairs (the weights dict too), for the cache."""
+    if fit_options is None:
+        return ()
+    if not isinstance(fit_options, dict):
+        raise TypeError(f"fit_options must be a dict of fit_pose arguments, got {fit_options!r}")
+    if "steps" in fit_options:
+        raise ValueError("fit_options must not hold 'steps': pass fit_steps")
+    out = []
+    for k, v in sorted(fit_options.items()):
+        if k == "weights":
+            v = tuple(sorted(dict(v).items()))
+        elif isinstance(v, list | np.ndarray):
+            v = tuple(np.asarray(v).tolist())
+        out.append((k, v))
+    return tuple(out)
 
 
 def make_estimator(
@@ -533,12 +600,19 @@ def make_estimator(
     camera: Any,
     config: Config,
     iterations: int | None = None,
-) -> Callable[[jax.Array], Poses]:
+    fit_steps: int = 0,
+    fit_options: dict[str, Any] | None = None,
+) -> Callable[..., Poses]:
     """Return `estimate(images) -> Poses`, a pure, already jitted function.
 
     variables: {"ppn": ..., "marn": ...} (a checkpoint's params). objects: the ObjectSet the
     nets were trained on. camera: K (3, 3) in pixels of the input images, or a dict with "K",
     "height" and "width". images: (B, H, W, 3) uint8 or float32 in [0, 1].
+    fit_steps: K > 0 adds `jaxpose.fit_pose` (K steps) after MARN (`fit_detections`) and the
+    function becomes `estimate(images, depth) -> Poses`, depth (B, H, W) metres from an RGB-D
+    camera aligned with the images (0 where unknown); fit_options: fit_pose's keyword
+    arguments (learning_rate, zoom, weights: default {"depth": 1.0}, "rgb" may join). With a
+    segmenter's masks instead of depth, call `fit_pose` on the returned poses.
 
     The returned function also works inside the caller's own `jax.jit`, `jax.vmap` (over a
     leading axis of images) and `jax.grad` (with respect to the images).
@@ -547,10 +621,38 @@ def make_estimator(
     model = PoseModel(cfg=config, num_classes=objects.num_classes)
     iterations = config.pipeline.iterations if iterations is None else iterations
     K = jnp.asarray(K)
-    run = jitted_estimator(model, iterations)
+    if isinstance(fit_steps, bool) or not isinstance(fit_steps, int | np.integer) or fit_steps < 0:
+        raise ValueError(f"fit_steps must be an int >= 0, got {fit_steps!r}")
+    options = _hashable_fit_options(fit_options)
+    weights = dict(dict(options).get("weights", (("depth", 1.0),)))
+    if fit_steps and "mask" in weights:
+        raise ValueError(
+            "fit_options weights: the estimator has no masks; drop 'mask' or call "
+            "jaxpose.fit_pose with a segmenter's masks"
+        )
+    run = jitted_estimator(model, iterations, False, int(fit_steps), options)
 
-    def estimate(images: jax.Array) -> Poses:
+    if not fit_steps:
+
+        def estimate(images: jax.Array) -> Poses:
+            check_images(images, height, width)
+            return run(variables, objects, K, images)
+
+        return estimate
+
+    def estimate_and_fit(images: jax.Array, depth: jax.Array | None = None) -> Poses:
         check_images(images, height, width)
-        return run(variables, objects, K, images)
+        if depth is None and "depth" in weights:
+            raise ValueError(
+                "estimate(images, depth): make_estimator(fit_steps > 0) fits the poses to "
+                "observed depth; pass depth (B, H, W) metres, or fit_options weights without "
+                "'depth'"
+            )
+        if depth is not None and tuple(np.shape(depth)) != tuple(np.shape(images))[:3]:
+            raise ValueError(
+                f"depth must have shape {tuple(np.shape(images))[:3]} (B, H, W of the images), "
+                f"got {tuple(np.shape(depth))}"
+            )
+        return run(variables, objects, K, images, depth)
 
-    return estimate
+    return estimate_and_fit

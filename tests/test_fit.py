@@ -1,5 +1,6 @@
 """jaxpose.fit.fit_pose: recovery of known poses from synthetic observations (mask only, mask +
-RGB), the best-iterate rule, invalid poses under jit, bad input. The renderer's pose gradients
+RGB, mask + depth; depth alone through the estimator's `fit_detections`), the best-iterate
+rule, invalid poses under jit, bad input. The renderer's pose gradients
 against finite differences are tests/test_render.py's.
 
 Scenes: tiny meshes (as tests/test_render.py builds them) rendered at ground-truth poses into a
@@ -17,6 +18,7 @@ import trimesh
 
 from jaxpose.fit import Observation, fit_pose
 from jaxpose.objects import ObjectSet
+from jaxpose.pipeline import Poses, fit_detections
 from renderers import mesh_from_trimesh, render, stack_meshes
 
 H, W = 160, 240
@@ -211,6 +213,41 @@ def test_invalid_poses_stay_finite_under_jit():
     assert np.asarray(fit.valid).tolist() == [False, False, False, True, True, True]
     for x in (fit.R, fit.t, fit.losses):
         assert np.all(np.isfinite(np.asarray(x)))
+
+
+def test_fit_detections_fits_detections_to_depth():
+    """The estimator's fit (`make_estimator(fit_steps=K)`): each detection of a (B = 1, D = 7)
+    batch fitted to observed depth alone, no mask, a wall 0.6 m behind the objects as an RGB-D
+    camera sees it. Over seeds 0-4 of this object set (an L and a box): mean translation error
+    per seed 8.6-12 % -> 0.8-1.2 % of the diameter (ratio <= 0.14), mean rotation error
+    5.5-7.8 -> 1.1-2.6 deg (ratio <= 0.36); with the ellipsoid, whose rotation depth leaves
+    ambiguous, rotation ratios 0.53-0.75. The invalid 7th slot and PPN's / MARN's stages stay
+    as they were."""
+    obj = np.array([0, 1, 0, 1, 0, 1])
+    obs, gt, (R0, t0), diam = _scene(obj, seed=4)
+    depth = np.where(np.asarray(obs.depth) > 0, np.asarray(obs.depth), 0.6).astype(np.float32)
+    R_pad = np.concatenate([R0, np.eye(3, dtype=np.float32)[None]])[None]  # (1, 7, 3, 3)
+    t_pad = np.concatenate([t0, [[0.05, 0.0, 0.4]]]).astype(np.float32)[None]
+    poses = Poses(
+        R=jnp.asarray(R_pad),
+        t=jnp.asarray(t_pad),
+        obj_idx=jnp.asarray(np.r_[obj, 0][None], jnp.int32),
+        score=jnp.ones((1, 7)),
+        valid=jnp.asarray([[True] * 6 + [False]]),
+        R_iters=jnp.asarray(R_pad)[:, :, None],
+        t_iters=jnp.asarray(t_pad)[:, :, None],
+    )
+    fitted = jax.jit(functools.partial(fit_detections, steps=STEPS))(
+        _objects(), obs.image[None], jnp.asarray(K)[None], poses, depth=jnp.asarray(depth)[None]
+    )
+    rot0, trans0 = _errors(R0, t0, gt, diam)
+    rot, trans = _errors(np.asarray(fitted.R[0, :6]), np.asarray(fitted.t[0, :6]), gt, diam)
+    assert np.mean(trans) < 0.016 and np.mean(trans) < 0.19 * np.mean(trans0), (trans, trans0)
+    assert np.mean(rot) < 0.48 * np.mean(rot0), (rot, rot0)
+    np.testing.assert_array_equal(np.asarray(fitted.R[0, 6]), R_pad[0, 6])
+    np.testing.assert_array_equal(np.asarray(fitted.t[0, 6]), t_pad[0, 6])
+    for a, b in ((fitted.R_iters, poses.R_iters), (fitted.t_iters, poses.t_iters)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 @pytest.mark.slow

@@ -91,6 +91,43 @@ def test_estimator_finite_on_nan_image(setup):
         assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
 
 
+def test_estimator_fit_steps_fits_to_depth_after_marn(setup):
+    """make_estimator(fit_steps=K): estimate(images, depth); fit_pose moves the final poses of
+    valid detections and leaves PPN's / MARN's stages as the plain estimator's (accuracy of
+    the fit: tests/test_fit.py)."""
+    cfg, ds, objects, model, variables, images = setup
+    plain = make_estimator(variables, objects, ds[0].K, cfg)(images)
+    estimate = make_estimator(variables, objects, ds[0].K, cfg, fit_steps=2)
+    with pytest.raises(ValueError, match=r"estimate\(images, depth\)"):
+        estimate(images)
+    with pytest.raises(ValueError, match="depth must have shape"):
+        estimate(images, np.zeros((2, 10, 10), np.float32))
+    poses = estimate(images, np.full(images.shape[:3], 0.8, np.float32))
+    assert all_finite(poses)
+    for a, b in ((poses.R_iters, plain.R_iters), (poses.t_iters, plain.t_iters)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    valid = np.asarray(plain.valid)
+    assert valid.any()  # (invalid slots stay put: tests/test_fit.py's fit_detections test)
+    moved = np.abs(np.asarray(poses.t) - np.asarray(plain.t)).max(axis=-1)
+    assert moved[valid].max() > 1e-4
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(fit_steps=-1), "fit_steps must be an int >= 0"),
+        (dict(fit_steps=2.0), "fit_steps must be an int >= 0"),
+        (dict(fit_steps=2, fit_options={"steps": 3}), "pass fit_steps"),
+        (dict(fit_steps=2, fit_options={"weights": {"mask": 1.0}}), "no masks"),
+        (dict(fit_steps=2, fit_options=[("zoom", 2.0)]), "fit_options must be a dict"),
+    ],
+)
+def test_estimator_rejects_bad_fit_settings(tiny_objects, kwargs, match):
+    K = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+    with pytest.raises((ValueError, TypeError), match=match):
+        make_estimator(None, tiny_objects, K, load_config("configs/tiny"), **kwargs)
+
+
 def _refine_loss(model, objects, images, K, obj_idx, R_gt, t_gt, marn_vars, R0, t0):
     ref = refine(model, marn_vars, objects, images, K, R0, t0, obj_idx, iterations=1)
     R = ref.R_iters[:, -1]
