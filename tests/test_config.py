@@ -1,8 +1,40 @@
 """jaxpose.config: overrides, config files and names; every error names the key or file."""
 
+import dataclasses
+from pathlib import Path
+
 import pytest
 
-from jaxpose.config import ConfigError, load_config
+from jaxpose.config import ConfigError, load_config, to_dict
+
+CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.py"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_every_shipped_config_loads_and_validates(path):
+    cfg = load_config(str(path))
+    assert dataclasses.is_dataclass(cfg) and cfg.name
+
+
+def test_cpu_config_is_tiny_trained_longer():
+    """configs/cpu changes only the schedule, the bookkeeping and the evaluation's size."""
+    tiny, cpu = to_dict(load_config("tiny")), to_dict(load_config("cpu"))
+    changed = {
+        f"{section}.{k}"
+        for section, fields in tiny.items()
+        if isinstance(fields, dict)
+        for k, v in fields.items()
+        if cpu[section][k] != v
+    }
+    assert changed == {
+        "train.steps",
+        "train.time_limit_s",
+        "train.warmup_steps",
+        "train.log_every",
+        "train.eval_every",
+        "train.checkpoint_every",
+        "data.max_eval_images",
+    }
 
 
 @pytest.mark.parametrize(

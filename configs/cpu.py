@@ -1,0 +1,30 @@
+"""An hour on 2 CPU cores: configs/tiny's nets and data, trained 30x longer.
+
+    python -m jaxpose.train --config configs/cpu --workdir runs/cpu
+
+`configs/tiny` (1/16-width PPN and MARN, MARN's pose block at 1/4 and an 8-channel embedding,
+64 x 64 zoom-in crops, the built-in synthetic set `data/synthetic_tiny_240`: 10 training
+scenes x 24 images and 2 held-out scenes at 240 x 320) for 5,000 steps of batch 2 (about 40
+passes over the 240 training images), a cosine schedule from Adam 3e-4 over those steps, and
+a stop after 55 minutes of training (`train.time_limit_s`) whatever the step; then the final
+checkpoint and the ADD(-S) / 2D-Proj table on all 48 held-out images. What one run gave, with
+its curves: docs/examples/README.md and bench/NOTES.md ("configs/cpu").
+"""
+
+from jaxpose.config import Config, load_config, override
+
+
+def get_config() -> Config:
+    return override(
+        load_config("tiny"),  # configs/tiny.py, resolved as `--config tiny` is
+        name="cpu",
+        **{
+            "train.steps": 5000,
+            "train.time_limit_s": 3300.0,
+            "train.warmup_steps": 100,
+            "train.log_every": 50,
+            "train.eval_every": 0,
+            "train.checkpoint_every": 500,
+            "data.max_eval_images": 48,
+        },
+    )
