@@ -5,7 +5,8 @@ held-out scenes x 24 images, 240 x 320) starts from its ground-truth pose pertur
 two ranges (fixed keys): "train" as MARN's training inputs (`objective.training_perturbation`:
 5-45 deg and / or 0-1 diameter), "small" (3-10 deg and 5-15 % of the diameter, both). Then
 `fit_pose` runs K steps with the mask term alone and with mask + RGB, against the dataset's
-ground-truth visible masks (`mask_visib`, standing in for a segmenter) and the image. All
+ground-truth visible masks (`mask_visib`, standing in for a segmenter) and the image, and with
+the RGB term alone against the image without any mask. All
 instances go through one call (N = every test instance, each with its own image); the time
 of a call for one image (N = max_objects instances) is measured too.
 
@@ -40,7 +41,10 @@ from jaxpose.fit import Observation, fit_pose  # noqa: E402
 from jaxpose.objective import training_perturbation  # noqa: E402
 from jaxpose.objects import ObjectSet  # noqa: E402
 
-SETTINGS = {"mask": (1.0, 0.0), "mask+rgb": (1.0, 1.0)}
+# (mask weight, RGB weight); "rgb" fits to the image alone, without the observed mask (the
+# render's own silhouette selects the compared pixels): what a user without a segmenter or
+# depth could do
+SETTINGS = {"mask": (1.0, 0.0), "mask+rgb": (1.0, 1.0), "rgb": (0.0, 1.0)}
 
 
 def load_instances(ds, objects: ObjectSet, max_objects: int) -> dict[str, np.ndarray]:
@@ -102,13 +106,14 @@ def timed_call(fn, args, repeats: int):
 
 
 @functools.cache
-def fitter(steps: int, learning_rate: float):
-    """jit(fit_pose) for `steps`, the weights as arguments (one compile for both settings)."""
+def fitter(steps: int, learning_rate: float, with_mask: bool = True):
+    """jit(fit_pose) for `steps`, the weights as arguments (one compile for the settings with
+    the observed mask; without it (`with_mask=False`) the mask argument and weight are unused)."""
 
     @jax.jit
     def fit(objects, obj_idx, R0, t0, K, image, mask, w_mask, w_rgb):
-        obs = Observation(image=image, mask=mask)
-        weights = {"mask": w_mask, "rgb": w_rgb}
+        obs = Observation(image=image, mask=mask if with_mask else None)
+        weights = {"mask": w_mask, "rgb": w_rgb} if with_mask else {"rgb": w_rgb}
         return fit_pose(
             objects,
             obj_idx,
@@ -150,17 +155,22 @@ def main(argv=None) -> None:
     masks = jnp.asarray(data["mask"])
     K = jnp.asarray(data["K"], jnp.float32)
 
-    rows, compile_s = [], {}
+    rows, compile_s, compiled = [], {}, {}
     lr = a.learning_rate
     for steps in a.steps:
         for rng_name, (R0, t0) in starts.items():
             before = add_s_correct(objects, data["obj_idx"], R0, t0, data["R"], data["t"])
             for setting, weights in SETTINGS.items():
                 args = (objects, obj_idx, R0, t0, K, images, masks, *weights)
-                if steps not in compile_s:
+                with_mask = weights[0] > 0
+                key = (steps, with_mask)
+                if key not in compiled:
                     t_compile = time.perf_counter()
-                    fit = fitter(steps, lr).lower(*args).compile()
-                    compile_s[steps] = time.perf_counter() - t_compile
+                    compiled[key] = fitter(steps, lr, with_mask).lower(*args).compile()
+                    compile_s[f"{steps}{'' if with_mask else ' (no mask)'}"] = (
+                        time.perf_counter() - t_compile
+                    )
+                fit = compiled[key]
                 res, timing = timed_call(fit, args, a.repeats)
                 after = add_s_correct(
                     objects,
@@ -188,7 +198,7 @@ def main(argv=None) -> None:
                 print(
                     f"{rng_name:5s} {setting:8s} K={steps:3d}  ADD(-S) {r['add_s_before']:5.1f} -> "
                     f"{r['add_s_after']:5.1f} %  {r['ms_per_call']:6.0f} ms / call of {n} "
-                    f"(CPU {r['cpu_ms_per_call']:.0f} ms; compiled in {compile_s[steps]:.0f} s)",
+                    f"(CPU {r['cpu_ms_per_call']:.0f} ms)",
                     flush=True,
                 )
 
@@ -199,8 +209,9 @@ def main(argv=None) -> None:
     R0, t0 = starts["small"]
     for steps in a.steps:
         args = (objects, obj_idx[slot], R0[slot], t0[slot], K[slot[0]], image0, masks[slot])
-        fit = fitter(steps, lr).lower(*args, 1.0, 1.0).compile()
+        fits = {m: fitter(steps, lr, m).lower(*args, 1.0, 1.0).compile() for m in (True, False)}
         for setting, weights in SETTINGS.items():
+            fit = fits[weights[0] > 0]
             timing = time_calls(fit, (*args, *weights), repeats=max(a.repeats, 3), warmup=1)
             per_image.append(
                 dict(
