@@ -50,9 +50,10 @@ train)
   rm -rf "$run"
   # 8 x 25 training images (generated here, on the GPU), training stops after `time_limit_s`
   # (compile included), then the final checkpoint and the evaluation on the held-out scenes
+  # (eval_every past the end: only that final one; eval_every=0 would skip it too)
   timeout 420 $py -m jaxpose.train --config configs/synthetic --workdir "$run" \
     data.synthetic_scenes=8 data.num_workers=6 data.max_eval_images=40 \
-    train.time_limit_s=${TRAIN_SECONDS:-240} train.eval_every=0 train.checkpoint_every=100000 \
+    train.time_limit_s=${TRAIN_SECONDS:-240} train.eval_every=100000 train.checkpoint_every=100000 \
     train.log_every=25 train.progress=false 2>&1 | grep -v "^Module\|^   " \
     | tee "$OUT/train_log.txt"
   cp "$run/metrics.jsonl" "$OUT/" 2>/dev/null

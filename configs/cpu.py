@@ -23,7 +23,7 @@ def get_config() -> Config:
             "train.time_limit_s": 3300.0,
             "train.warmup_steps": 100,
             "train.log_every": 50,
-            "train.eval_every": 0,
+            "train.eval_every": 5000,  # once, after the last step (0 would skip that too)
             "train.checkpoint_every": 500,
             "data.max_eval_images": 48,
         },

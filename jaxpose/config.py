@@ -138,7 +138,7 @@ class TrainConfig:
     train_iterations: int = 2  # refinement iterations unrolled in training
     nan_policy: str = "skip"  # skip | stop: what a non-finite loss does
     log_every: int = 10
-    eval_every: int = 500  # 0: no evaluation during training
+    eval_every: int = 500  # and after the last step; 0: no evaluation at all, not even then
     checkpoint_every: int = 200
     keep_checkpoints: int = 3
     distributed: bool = False  # call jax.distributed.initialize() (multi-host)
