@@ -17,7 +17,8 @@ With --run, a trained run evaluated as MARN alone, e.g. (about 15 min on 2 busy 
         --iterations 2
 
 also tiny_overlay.png (`python -m jaxpose.predict --sample 22`), tiny_train_losses.png and
-tiny_accuracy_perturbed-gt_it2.png (`python -m jaxpose.plots`).
+tiny_accuracy_perturbed-gt_it2.png (`python -m jaxpose.plots`); `--prefix cpu` names them
+cpu_* (the `configs/cpu` run), `--run-only` skips the synthetic-input pictures.
 """
 
 from __future__ import annotations
@@ -121,16 +122,17 @@ def eval_example(out: Path) -> Path:
     return path
 
 
-def run_examples(run: Path, out: Path) -> list[Path]:
+def run_examples(run: Path, out: Path, prefix: str = "tiny") -> list[Path]:
     """From a trained run evaluated with `--init perturbed-gt --iterations 2`: the predict
-    overlay of held-out sample SAMPLE, the loss curves and the perturbed-GT accuracy curves."""
-    written = [out / "tiny_overlay.png"]
+    overlay of held-out sample SAMPLE, the loss curves and the perturbed-GT accuracy curves,
+    as <prefix>_overlay.png, <prefix>_train_losses.png, <prefix>_accuracy_perturbed-gt_it2.png."""
+    written = [out / f"{prefix}_overlay.png"]
     predict.main(["--checkpoint", str(run), "--sample", str(SAMPLE), "--out", str(written[0])])
     with tempfile.TemporaryDirectory() as tmp:
         plots.main(["--run", str(run), "--eval", "perturbed-gt_it2", "--out", tmp])
         (accuracy,) = Path(tmp).glob("accuracy_perturbed-gt_it2_*.png")
-        for src, name in ((Path(tmp) / "train_losses.png", "tiny_train_losses.png"),
-                          (accuracy, "tiny_accuracy_perturbed-gt_it2.png")):  # fmt: skip
+        for src, name in ((Path(tmp) / "train_losses.png", f"{prefix}_train_losses.png"),
+                          (accuracy, f"{prefix}_accuracy_perturbed-gt_it2.png")):  # fmt: skip
             written.append(Path(shutil.copy(src, out / name)))
     return written
 
@@ -139,11 +141,14 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", default=None, help="a trained (and evaluated) run folder")
     p.add_argument("--out", default="docs/examples", help="folder for the pictures")
+    p.add_argument("--prefix", default="tiny", help="file name prefix of the run's pictures")
+    p.add_argument("--run-only", action="store_true", help="only the run's pictures")
     args = p.parse_args()
     out = Path(args.out)
-    written = [*overlay_examples(out), accuracy_example(out), eval_example(out)]
+    written = [] if args.run_only else [*overlay_examples(out), accuracy_example(out),
+                                        eval_example(out)]  # fmt: skip
     if args.run is not None:
-        written += run_examples(Path(args.run), out)
+        written += run_examples(Path(args.run), out, args.prefix)
     print("wrote " + ", ".join(str(w) for w in written))
 
 
