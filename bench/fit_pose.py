@@ -11,7 +11,10 @@ instances go through one call (N = every test instance, each with its own image)
 of a call for one image (N = max_objects instances) is measured too.
 
     python bench/fit_pose.py [--config configs/tiny] [--steps 10 50] [--out PATH]
-        [--learning-rate 0.2] [section.field=value ...]
+        [--learning-rate 0.2] [--checkpoint RUN [--iterations 2]] [section.field=value ...]
+
+With --checkpoint (a trained run on the same dataset), a third range, "train+marn": the
+training-range starts refined by the run's MARN (`--iterations`), i.e. `fit_pose` after MARN.
 
 Prints a table and writes JSON (default bench/results/fit_pose_<backend>.json). ADD(-S) is
 `jaxpose.metrics` (ADD-S for symmetric objects) at 10 % of the diameter.
@@ -34,12 +37,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import device_name, time_calls  # noqa: E402
 from jaxpose import metrics  # noqa: E402
+from jaxpose.checkpoints import load_trained  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.data.datasets import build_datasets  # noqa: E402
 from jaxpose.data.targets import perturb_pose  # noqa: E402
 from jaxpose.fit import Observation, fit_pose  # noqa: E402
 from jaxpose.objective import training_perturbation  # noqa: E402
 from jaxpose.objects import ObjectSet  # noqa: E402
+from jaxpose.pipeline import PoseModel, refine  # noqa: E402
 
 # (mask weight, RGB weight); "rgb" fits to the image alone, without the observed mask (the
 # render's own silhouette selects the compared pixels): what a user without a segmenter or
@@ -93,6 +98,27 @@ def perturbations(data, objects, cfg, key) -> dict[str, tuple[np.ndarray, np.nda
     return {k: jax.device_get(v) for k, v in (("train", train), ("small", small))}
 
 
+def refined_by_marn(run: str, iterations: int, data, start) -> tuple[np.ndarray, np.ndarray]:
+    """The starts (R0, t0) of every instance refined by a trained run's MARN, one image each."""
+    cfg, variables, objects, _, _ = load_trained(run)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    images = jnp.asarray(data["images"], jnp.float32)[data["image"]] / 255.0
+    fn = jax.jit(
+        lambda img, K, R0, t0, o: refine(
+            model, variables["marn"], objects, img, K, R0, t0, o, iterations
+        )
+    )
+    R, t = [], []
+    for k in range(0, len(data["obj_idx"]), 8):  # 8 instances per call
+        sl = slice(k, k + 8)
+        ref = fn(images[sl], jnp.asarray(data["K"][sl], jnp.float32),
+                 jnp.asarray(start[0][sl])[:, None], jnp.asarray(start[1][sl])[:, None],
+                 jnp.asarray(data["obj_idx"][sl], jnp.int32)[:, None])  # fmt: skip
+        R.append(np.asarray(ref.R_iters[:, -1]))
+        t.append(np.asarray(ref.t_iters[:, -1]))
+    return np.concatenate(R), np.concatenate(t)
+
+
 def timed_call(fn, args, repeats: int):
     """(the last result, `time_calls` timings) of `repeats` calls fn(*args)."""
     kept = []
@@ -135,6 +161,8 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, nargs="+", default=[10, 50])
     ap.add_argument("--learning-rate", type=float, default=0.2, help="fit_pose's (default)")
     ap.add_argument("--repeats", type=int, default=1, help="timed calls per setting")
+    ap.add_argument("--checkpoint", default=None, help="a trained run: fit after its MARN too")
+    ap.add_argument("--iterations", type=int, default=2, help="MARN iterations (--checkpoint)")
     ap.add_argument("--out", default=None)
     ap.add_argument("overrides", nargs="*", help="config overrides section.field=value")
     a = ap.parse_args(argv)
@@ -150,6 +178,8 @@ def main(argv=None) -> None:
         flush=True,
     )
     starts = perturbations(data, objects, cfg, jax.random.PRNGKey(0))
+    if a.checkpoint:
+        starts["train+marn"] = refined_by_marn(a.checkpoint, a.iterations, data, starts["train"])
     obj_idx = jnp.asarray(data["obj_idx"], jnp.int32)
     images = jnp.asarray(data["images"], jnp.float32)[data["image"]] / 255.0  # (N, H, W, 3)
     masks = jnp.asarray(data["mask"])
@@ -196,8 +226,9 @@ def main(argv=None) -> None:
                 )
                 r = rows[-1]
                 print(
-                    f"{rng_name:5s} {setting:8s} K={steps:3d}  ADD(-S) {r['add_s_before']:5.1f} -> "
-                    f"{r['add_s_after']:5.1f} %  {r['ms_per_call']:6.0f} ms / call of {n} "
+                    f"{rng_name:10s} {setting:8s} K={steps:3d}  ADD(-S) "
+                    f"{r['add_s_before']:5.1f} -> {r['add_s_after']:5.1f} %  "
+                    f"{r['ms_per_call']:6.0f} ms / call of {n} "
                     f"(CPU {r['cpu_ms_per_call']:.0f} ms)",
                     flush=True,
                 )
@@ -253,7 +284,11 @@ def main(argv=None) -> None:
         instances=n,
         images=len(test_ds),
         masks="dataset mask_visib (ground truth)",
-        ranges={"train": "objective.training_perturbation", "small": "3-10 deg, 5-15 % diam"},
+        ranges={
+            "train": "objective.training_perturbation",
+            "small": "3-10 deg, 5-15 % diam",
+            "train+marn": f"train, refined by {a.checkpoint} ({a.iterations} iterations)",
+        },  # fmt: skip
         compile_s=compile_s,
     )
     out.write_text(json.dumps({"meta": meta, "rows": rows, "per_image": per_image}, indent=1))
