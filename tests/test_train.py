@@ -232,10 +232,11 @@ def test_marn_overfits_one_batch(step_setup):
     assert float(jax.jit(l_ref)(params)) < first / 3
 
 
-# 2 simulated devices, no more than CI's cores: with 4 on 2 cores, the devices that reached a
-# collective held the threads the others needed to reach it, and the step deadlocked (CI,
-# 2026-12-17). A device's thread can still wait minutes for a core, so the CPU collectives'
-# 40 s default timeouts (after which XLA aborts the process) are raised past any such stall.
+# 2 simulated devices, no more than CI's cores: with 4 on 2 cores the step deadlocked in a
+# collective (CI, 2026-12-17: "Expected 4 threads to join the rendezvous", 0 % CPU; reproduced
+# here; presumably the devices waiting in it held the threads the others needed to reach it).
+# A device's thread can still wait minutes for a core, so the CPU collectives' 40 s default
+# timeouts (after which XLA aborts the process) are raised past any such stall.
 SHARDING_XLA_FLAGS = (
     "--xla_force_host_platform_device_count=2"
     " --xla_cpu_collective_timeout_seconds=300"
