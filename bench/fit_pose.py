@@ -98,11 +98,13 @@ def perturbations(data, objects, cfg, key) -> dict[str, tuple[np.ndarray, np.nda
     return {k: jax.device_get(v) for k, v in (("train", train), ("small", small))}
 
 
-def refined_by_marn(run: str, iterations: int, data, start) -> tuple[np.ndarray, np.ndarray]:
-    """The starts (R0, t0) of every instance refined by a trained run's MARN, one image each."""
+def refined_by_marn(
+    run: str, iterations: int, data, images: jax.Array, start
+) -> tuple[np.ndarray, np.ndarray]:
+    """The starts (R0, t0) of every instance refined by a trained run's MARN; images (N, H, W,
+    3) float [0, 1], each instance's own."""
     cfg, variables, objects, _, _ = load_trained(run)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
-    images = jnp.asarray(data["images"], jnp.float32)[data["image"]] / 255.0
     fn = jax.jit(
         lambda img, K, R0, t0, o: refine(
             model, variables["marn"], objects, img, K, R0, t0, o, iterations
@@ -178,10 +180,12 @@ def main(argv=None) -> None:
         flush=True,
     )
     starts = perturbations(data, objects, cfg, jax.random.PRNGKey(0))
-    if a.checkpoint:
-        starts["train+marn"] = refined_by_marn(a.checkpoint, a.iterations, data, starts["train"])
     obj_idx = jnp.asarray(data["obj_idx"], jnp.int32)
     images = jnp.asarray(data["images"], jnp.float32)[data["image"]] / 255.0  # (N, H, W, 3)
+    if a.checkpoint:
+        starts["train+marn"] = refined_by_marn(
+            a.checkpoint, a.iterations, data, images, starts["train"]
+        )
     masks = jnp.asarray(data["mask"])
     K = jnp.asarray(data["K"], jnp.float32)
 

@@ -507,6 +507,10 @@ def check_camera(camera: Any) -> tuple[np.ndarray, int | None, int | None]:
     return check_intrinsics(K, "camera"), height, width
 
 
+# fit_detections' default fit_pose weights (the estimator has no masks; see its docstring)
+FIT_WEIGHTS = {"depth": 1.0}
+
+
 def fit_detections(
     objects: ObjectSet,
     images: jax.Array,
@@ -531,7 +535,7 @@ def fit_detections(
     R, t become the fitted poses where both the detection and the fit are valid, and stay
     MARN's elsewhere; R_iters, t_iters keep PPN's and MARN's stages.
     """
-    options = {"weights": {"depth": 1.0}, **(options or {})}
+    options = {"weights": FIT_WEIGHTS, **(options or {})}
 
     def one(image, depth_b, K_b, obj_idx, R, t, valid):
         obs = Observation(image=image, depth=depth_b)
@@ -624,7 +628,7 @@ def make_estimator(
     if isinstance(fit_steps, bool) or not isinstance(fit_steps, int | np.integer) or fit_steps < 0:
         raise ValueError(f"fit_steps must be an int >= 0, got {fit_steps!r}")
     options = _hashable_fit_options(fit_options)
-    weights = dict(dict(options).get("weights", (("depth", 1.0),)))
+    weights = dict(dict(options).get("weights", FIT_WEIGHTS))
     if fit_steps and "mask" in weights:
         raise ValueError(
             "fit_options weights: the estimator has no masks; drop 'mask' or call "

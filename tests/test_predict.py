@@ -94,8 +94,6 @@ def test_read_image_errors_name_the_file(tmp_path):
     predict.write_image(tmp_path / "ok.png", rgb)
     np.testing.assert_array_equal(predict.read_image(tmp_path / "ok.png"), rgb)
     # a JPEG cut to 60 %: OpenCV alone decodes the part it has (the rest grey); ours refuses it
-    import cv2
-
     noisy = np.random.default_rng(0).integers(0, 256, (64, 80, 3), dtype=np.uint8)
     cut = tmp_path / "cut.jpg"
     assert cv2.imwrite(str(cut), noisy)
