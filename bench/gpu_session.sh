@@ -9,6 +9,7 @@
 #   bash bench/gpu_session.sh train   # a few minutes of configs/synthetic, eval, an overlay
 #   bash bench/gpu_session.sh torch   # the PyTorch baseline of the same nets, vs fps JSON
 #   bash bench/gpu_session.sh learn   # bench/marn_learnability.py variants side by side
+#   bash bench/gpu_session.sh ppn     # bench/ppn_learnability.py variants side by side
 #   bash bench/gpu_session.sh regress # bench/update_regression.py variants side by side
 set -uo pipefail
 OUT=${OUT:-bench/results/gpu}
@@ -61,10 +62,14 @@ train)
     --out "$OUT/overlay.png" --strip "$OUT/strip.png" --json "$OUT/pred.json" 2>&1 \
     | grep -v "^Module\|^   " | tail -5
   ;;
-learn)
-  # MARN learnability (tiny config, validation scenes) under the settings that issue 13 asks
-  # to decide; small nets leave the GPU idle, so the variants share it (LEARN_PARALLEL at a
-  # time); logs and JSON end in one learn.tgz ($OUT brings back at most 8 files)
+learn|ppn)
+  # MARN (learn) or PPN (ppn) learnability (tiny config, validation scenes) under the settings
+  # that issue 13 asks to decide; small nets leave the GPU idle, so the variants share it
+  # (LEARN_PARALLEL at a time); logs and JSON end in one learn.tgz / ppn.tgz ($OUT brings back
+  # at most 8 files)
+  mode=$1
+  bench=bench/marn_learnability.py
+  [ "$mode" = ppn ] && bench=bench/ppn_learnability.py
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   $py -c "from jaxpose.config import load_config; from jaxpose.data.datasets import build_datasets; \
 build_datasets(load_config('configs/tiny'))" 2>&1 | tail -1
@@ -72,19 +77,19 @@ build_datasets(load_config('configs/tiny'))" 2>&1 | tail -1
     --score-every ${LEARN_SCORE_EVERY:-500} --score-images 48"
   run() {  # name, overrides...
     local name=$1; shift
-    timeout $((${LEARN_MINUTES:-4} * 60 + 150)) $py bench/marn_learnability.py $common \
-      --out "$OUT/learn/$name.json" train.steps=${LEARN_STEPS:-2000} "$@" \
-      > "$OUT/learn/$name.log" 2>&1
-    grep "score @" "$OUT/learn/$name.log" | sed "s/^/$name /"
+    timeout $((${LEARN_MINUTES:-4} * 60 + 150)) $py $bench $common \
+      --out "$OUT/$mode/$name.json" train.steps=${LEARN_STEPS:-2000} "$@" \
+      > "$OUT/$mode/$name.log" 2>&1
+    grep -A2 "score @" "$OUT/$mode/$name.log" | grep -v "^--" | sed "s/^/$name /"
   }
-  mkdir -p "$OUT/learn"
+  mkdir -p "$OUT/$mode"
   IFS=';' read -ra variants <<< "${LEARN_VARIANTS:?name overrides;name overrides;...}"
   par=${LEARN_PARALLEL:-6}
   for ((k = 0; k < ${#variants[@]}; k += par)); do
     for v in "${variants[@]:k:par}"; do run $v & done
     wait
   done
-  tar czf "$OUT/learn.tgz" -C "$OUT" learn && rm -r "$OUT/learn"
+  tar czf "$OUT/$mode.tgz" -C "$OUT" $mode && rm -r "$OUT/$mode"
   ;;
 regress)
   # bench/update_regression.py variants side by side on one set of cut tuples (cut once, here);
