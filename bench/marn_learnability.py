@@ -127,7 +127,7 @@ def main(argv=None) -> None:
 
     steps_per_epoch = max(len(loader), 1)
     n_steps = args.steps or total_steps(cfg, steps_per_epoch)
-    optimizer = make_optimizer(cfg, steps_per_epoch)
+    optimizer = make_optimizer(cfg, steps_per_epoch, "marn")
     variables = model.init(init_key(cfg.train.seed))
     opt_state = optimizer.init(variables["marn"]["params"])
 

@@ -40,27 +40,45 @@ def with_params(variables: Any, params: dict[str, Any]) -> Any:
     return {k: {**v, "params": params[k]} for k, v in variables.items()}
 
 
-def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
+def make_optimizer(
+    cfg: Config, steps_per_epoch: int, part: str | None = None
+) -> optax.GradientTransformation:
+    """Adam with warm-up and the `train.schedule` decay, after global-norm gradient clipping.
+
+    part: None for the params of the whole model ({"ppn": ..., "marn": ...}), "ppn" or "marn"
+    for one sub-network's params alone (the learnability benches). PPN's peak rate is
+    `train.ppn_learning_rate` where that is > 0, else `train.learning_rate` as MARN's.
+    """
+    if part not in (None, "ppn", "marn"):
+        raise ValueError(f"part must be None, 'ppn' or 'marn', got {part!r}")
     t = cfg.train
     total = max(total_steps(cfg, steps_per_epoch), 1)
     warmup = max(min(t.warmup_steps, total - 1), 1)
-    if t.schedule == "cosine":
-        schedule = optax.warmup_cosine_decay_schedule(
-            t.learning_rate / warmup,
-            t.learning_rate,
-            warmup,
-            max(total, warmup + 1),
-            t.learning_rate * 0.01,
-        )
-    else:
-        schedule = optax.join_schedules(
-            [
-                optax.linear_schedule(t.learning_rate / warmup, t.learning_rate, warmup),
-                optax.constant_schedule(t.learning_rate),
-            ],
-            [warmup],
-        )
-    return optax.chain(optax.clip_by_global_norm(t.grad_clip_norm), optax.adam(schedule))
+
+    def adam(lr: float) -> optax.GradientTransformation:
+        if t.schedule == "cosine":
+            schedule = optax.warmup_cosine_decay_schedule(
+                lr / warmup, lr, warmup, max(total, warmup + 1), lr * 0.01
+            )
+        else:
+            schedule = optax.join_schedules(
+                [optax.linear_schedule(lr / warmup, lr, warmup), optax.constant_schedule(lr)],
+                [warmup],
+            )
+        return optax.adam(schedule)
+
+    ppn_lr = t.ppn_learning_rate if t.ppn_learning_rate > 0 else t.learning_rate
+    clip = optax.clip_by_global_norm(t.grad_clip_norm)
+    if part is not None:
+        return optax.chain(clip, adam(ppn_lr if part == "ppn" else t.learning_rate))
+    if ppn_lr == t.learning_rate:  # one Adam: the optimiser state of runs before the split
+        return optax.chain(clip, adam(t.learning_rate))
+
+    def labels(params: dict[str, Any]) -> dict[str, Any]:  # each leaf: the name of its net
+        return {name: jax.tree.map(lambda _, n=name: n, p) for name, p in params.items()}
+
+    split = optax.multi_transform({"ppn": adam(ppn_lr), "marn": adam(t.learning_rate)}, labels)
+    return optax.chain(clip, split)
 
 
 def total_steps(cfg: Config, steps_per_epoch: int) -> int:

@@ -121,6 +121,9 @@ class TrainConfig:
     steps: int = 0  # if > 0, stop after this many steps (overrides epochs)
     time_limit_s: float = 0.0  # if > 0, stop (checkpoint, evaluate) once training ran this long
     learning_rate: float = 1e-4
+    # > 0: PPN's own peak rate, MARN keeping learning_rate (0: one rate for both); from random
+    # weights PPN learns at 1e-3 where MARN learns nothing (bench/NOTES.md, issue 13)
+    ppn_learning_rate: float = 0.0
     warmup_steps: int = 200
     schedule: str = "cosine"  # cosine | constant
     grad_clip_norm: float = 10.0

@@ -184,3 +184,33 @@ def test_evaluate_and_predict_cli_name_the_broken_checkpoint(run_copy, tmp_path,
     argv = ["--checkpoint", str(run_copy), "--sample", "0", "--out", str(tmp_path / "o.png")]
     err = cli_error(capsys, predict.main, argv)
     assert f"cannot restore checkpoint {run_copy / 'checkpoints' / '2'}" in err, err
+
+
+@pytest.mark.parametrize("ppn_lr", [0.0, 1e-3])
+def test_optimizer_gives_ppn_its_own_rate(ppn_lr):
+    """Adam's first update is -lr * sign(g) (to its eps): PPN's parameters move by
+    `train.ppn_learning_rate` where it is set, MARN's by `train.learning_rate`, whether the
+    optimiser holds the whole model or one net alone (the learnability benches)."""
+    import jax.numpy as jnp
+
+    from jaxpose.checkpoints import make_optimizer
+    from jaxpose.config import load_config
+
+    cfg = load_config(
+        "configs/tiny",
+        ["train.learning_rate=3e-4", f"train.ppn_learning_rate={ppn_lr}",
+         "train.schedule=constant", "train.warmup_steps=1", "train.steps=10"],
+    )  # fmt: skip
+    want = {"ppn": ppn_lr or 3e-4, "marn": 3e-4}
+    params = {"ppn": {"w": jnp.ones(3)}, "marn": {"w": jnp.ones(2)}}
+    grads = {"ppn": {"w": jnp.full(3, 0.5)}, "marn": {"w": jnp.full(2, -2.0)}}
+    opt = make_optimizer(cfg, 1)
+    updates, _ = opt.update(grads, opt.init(params), params)
+    for net, lr in want.items():
+        sign = np.sign(np.asarray(grads[net]["w"]))
+        np.testing.assert_allclose(updates[net]["w"], -lr * sign, rtol=1e-4)
+        alone = make_optimizer(cfg, 1, net)
+        u, _ = alone.update(grads[net], alone.init(params[net]), params[net])
+        np.testing.assert_allclose(u["w"], -lr * sign, rtol=1e-4)
+    with pytest.raises(ValueError, match="part must be"):
+        make_optimizer(cfg, 1, "flow")
