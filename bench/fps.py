@@ -14,6 +14,13 @@ analysis of the compiled function; XLA counts a loop body once, so a full-model 
 keeps XLA's raw figure). Weights are random (speed does not depend on them).
 Prints a table and writes JSON to bench/results/fps_<device>.json.
 
+Tracking (`jaxpose.track`, batch 1, first dtype, each detection count): "track T=n" is one
+tracking step that does not re-detect (MARN n iterations on every slot + the tracking score; no
+PPN), "fit_pose K=n" is `jaxpose.fit_pose` alone, n Adam steps to the frame's depth for the D
+slots (fit_pose's default 64 x 64 window). XLA counts their loop bodies once: their GFLOPs are
+XLA's raw figure. `--track-iterations` / `--fit-steps` with no values skip them; `--iterations`
+with none skips the estimator rows.
+
 `--stages` adds a breakdown of one refinement iteration (for the first dtype, each batch and
 detection count): the render of all crops, the real crops, MARN on all crop pairs, each timed
 alone, so the cost of a full-model frame can be attributed (see bench/NOTES.md).
@@ -85,6 +92,8 @@ def make_row(case: str, iterations: int, detections: int, batch: int, dtype: str
 
 def run(args) -> list[dict]:
     rows = []
+    if not args.iterations:
+        return rows
     objects = builtin_objects(num_points=1000)
     key = jax.random.PRNGKey(0)
     for dtype in args.dtypes:
@@ -120,6 +129,51 @@ def run(args) -> list[dict]:
                     print(format_row(row), flush=True)
                     if args.out:
                         save(args, rows)
+    return rows
+
+
+def track_rows(args, objects, dtype: str) -> list[dict]:
+    """One tracking step without re-detection (MARN T iterations) and fit_pose with depth (K
+    steps) on one frame, for each detection count (module docstring)."""
+    from jaxpose.fit import Observation, fit_pose
+    from jaxpose.track import init_state, track_step
+
+    rows = []
+    key = jax.random.PRNGKey(2)
+    frame = jax.random.uniform(key, (HEIGHT, WIDTH, 3), jnp.float32)
+    depth = jnp.full((HEIGHT, WIDTH), 0.8, jnp.float32)
+    K = jnp.asarray(LINEMOD_K, jnp.float32)
+    for detections in args.detections:
+        cfg = bench_config(args, dtype, detections)
+        model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+        variables = model.init(key)
+        idx = jnp.arange(detections, dtype=jnp.int32) % objects.num_classes
+        R = jnp.broadcast_to(jnp.eye(3), (detections, 3, 3))
+        t = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.8]), (detections, 3))
+        state = init_state(detections, idx, R, t)  # valid, score 1: the step does not detect
+        cases = []
+        for T in args.track_iterations:
+
+            def f_track(v, o, K, s, f, T=T, model=model):
+                return track_step(model, v, o, K, s, f, None, T)
+
+            cases.append((f"track T={T}", T, f_track, (variables, objects, K, state, frame)))
+        for steps in args.fit_steps:
+
+            def f_fit(o, idx, R, t, K, f, d, steps=steps):
+                obs = Observation(image=f, depth=d)
+                return fit_pose(o, idx, R, t, K, obs, steps=steps, weights={"depth": 1.0})
+
+            cases.append((f"fit_pose K={steps}", 0, f_fit, (objects, idx, R, t, K, frame, depth)))
+        for name, iterations, fn, fargs in cases:
+            try:
+                r = time_case(fn, fargs, args.warmup, args.repeats)
+            except Exception as e:  # record and go on
+                print(f"  failed: {name} D={detections}: {e}")
+                continue
+            row = make_row(name, iterations, detections, 1, dtype, r)
+            rows.append(row)
+            print(format_row(row), flush=True)
     return rows
 
 
@@ -229,7 +283,9 @@ def main(argv=None):
     )
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64] if gpu else [1, 16])
     parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
-    parser.add_argument("--iterations", type=int, nargs="+", default=[0, 2, 4])
+    parser.add_argument("--iterations", type=int, nargs="*", default=[0, 2, 4])
+    parser.add_argument("--track-iterations", type=int, nargs="*", default=[1, 2])
+    parser.add_argument("--fit-steps", type=int, nargs="*", default=[10, 50])
     parser.add_argument("--detections", type=int, nargs="+", default=[1, 4])
     parser.add_argument("--width", type=float, default=1.0, help="channel multiplier (1.0 = paper)")
     parser.add_argument("--warmup", type=int, default=5 if gpu else 1)
@@ -245,6 +301,9 @@ def main(argv=None):
     print(HEADER)
     rows = run(args)
     save(args, rows)
+    if args.track_iterations or args.fit_steps:
+        rows += track_rows(args, builtin_objects(num_points=1000), args.dtypes[0])
+        save(args, rows)
     if args.stages:
         rows += stage_rows(args, builtin_objects(num_points=1000), args.dtypes[0])
         save(args, rows)

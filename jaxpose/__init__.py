@@ -6,6 +6,8 @@ load; `import jaxpose` alone loads none of them):
     estimate = jaxpose.make_estimator(variables, objects, K, cfg)
     poses = estimate(images)
     fit = jaxpose.fit_pose(objects, obj_idx, R0, t0, K, jaxpose.Observation(image, mask))
+    track = jaxpose.make_tracker(variables, objects, K, cfg)
+    state, out = track(jaxpose.init_state(cfg.pipeline.max_detections), frame)
 """
 
 from __future__ import annotations
@@ -19,16 +21,20 @@ if TYPE_CHECKING:
     from jaxpose.fit import FitResult, Observation, fit_pose
     from jaxpose.objects import ObjectSet
     from jaxpose.pipeline import PoseModel, make_estimator
+    from jaxpose.track import TrackState, init_state, make_tracker
 
 __all__ = [
     "FitResult",
     "ObjectSet",
     "Observation",
     "PoseModel",
+    "TrackState",
     "fit_pose",
+    "init_state",
     "load_config",
     "load_trained",
     "make_estimator",
+    "make_tracker",
 ]
 
 _HOME = {
@@ -36,10 +42,13 @@ _HOME = {
     "ObjectSet": "jaxpose.objects",
     "Observation": "jaxpose.fit",
     "PoseModel": "jaxpose.pipeline",
+    "TrackState": "jaxpose.track",
     "fit_pose": "jaxpose.fit",
+    "init_state": "jaxpose.track",
     "load_config": "jaxpose.config",
     "load_trained": "jaxpose.checkpoints",
     "make_estimator": "jaxpose.pipeline",
+    "make_tracker": "jaxpose.track",
 }
 
 

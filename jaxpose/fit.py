@@ -73,7 +73,14 @@ from jaxpose.flow import bilinear_sample
 from jaxpose.objects import ObjectSet
 from renderers import render
 
-__all__ = ["FitResult", "Observation", "TERMS", "fit_pose"]
+__all__ = [
+    "FitResult",
+    "Observation",
+    "TERMS",
+    "crop_observation",
+    "fit_pose",
+    "normalize_brightness",
+]
 
 TERMS = ("mask", "rgb", "depth")
 _CHARB_EPS = 0.01
@@ -163,7 +170,7 @@ def _charbonnier(d: jax.Array) -> jax.Array:
     return jnp.sqrt(d * d + _CHARB_EPS**2) - _CHARB_EPS
 
 
-def _normalize_brightness(rgb: jax.Array) -> jax.Array:
+def normalize_brightness(rgb: jax.Array) -> jax.Array:
     """rgb / (its mean over channels + 0.05): the colour without the (white) shading's level."""
     return rgb / (jnp.mean(rgb, axis=-1, keepdims=True) + _BRIGHTNESS_EPS)
 
@@ -177,7 +184,7 @@ def _sample(x: jax.Array, coords: jax.Array) -> jax.Array:
     return bilinear_sample(x, coords, padding="zeros")
 
 
-def _crop_observation(obs: Observation, coords: jax.Array) -> dict[str, jax.Array]:
+def crop_observation(obs: Observation, coords: jax.Array) -> dict[str, jax.Array]:
     """The observation at the window's sample positions, crop-sized (N, S, S, ...)."""
     image = obs.image
     if image.dtype == jnp.uint8:
@@ -225,7 +232,7 @@ def _instance_losses(
         terms = []
         rgb_r, rgb_o = rendered.rgb, obs["rgb"] * m_o
         if rgb_normalize:
-            rgb_r, rgb_o = _normalize_brightness(rgb_r), _normalize_brightness(rgb_o)
+            rgb_r, rgb_o = normalize_brightness(rgb_r), normalize_brightness(rgb_o)
         for g in blurs:
             d = _blur(rgb_r, g) - _blur(rgb_o, g)
             w = jax.lax.stop_gradient(jnp.maximum(_blur(m_r, g), _blur(m_o, g)))[..., 0]
@@ -353,7 +360,7 @@ def fit_pose(
         zoom,
     )
     # the observation is data, not a function of the pose: no gradient through the window
-    obs = _crop_observation(observation, jax.lax.stop_gradient(win.coords))
+    obs = crop_observation(observation, jax.lax.stop_gradient(win.coords))
     K_crop = jax.lax.stop_gradient(win.K_crop)
     blurs = [_gaussian_matrix(crop_size, s) for s in blur_px]
 

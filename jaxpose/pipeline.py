@@ -440,7 +440,8 @@ def estimate_with_records(
     return poses, ref.records
 
 
-def _as_float_images(images: jax.Array) -> jax.Array:
+def as_float_images(images: jax.Array) -> jax.Array:
+    """float32 images in [0, 1]: uint8 scaled by 1 / 255, other dtypes cast."""
     if images.dtype == jnp.uint8:
         return images.astype(jnp.float32) / 255.0
     return images.astype(jnp.float32)
@@ -568,7 +569,7 @@ def jitted_estimator(
 
     @jax.jit
     def run(variables, objects, K, images, depth=None):
-        images = _as_float_images(images)
+        images = as_float_images(images)
         K_b = jnp.broadcast_to(K, (images.shape[0], 3, 3))
         out = estimate(model, variables, objects, images, K_b, iterations)
         if not fit_steps:
@@ -580,7 +581,7 @@ def jitted_estimator(
     return run
 
 
-def _hashable_fit_options(fit_options: dict[str, Any] | None) -> tuple[tuple[str, Any], ...]:
+def hashable_fit_options(fit_options: dict[str, Any] | None) -> tuple[tuple[str, Any], ...]:
     """fit_pose's keyword arguments as sorted pairs (the weights dict too), for the cache."""
     if fit_options is None:
         return ()
@@ -627,7 +628,7 @@ def make_estimator(
     K = jnp.asarray(K)
     if isinstance(fit_steps, bool) or not isinstance(fit_steps, int | np.integer) or fit_steps < 0:
         raise ValueError(f"fit_steps must be an int >= 0, got {fit_steps!r}")
-    options = _hashable_fit_options(fit_options)
+    options = hashable_fit_options(fit_options)
     weights = dict(dict(options).get("weights", FIT_WEIGHTS))
     if fit_steps and "mask" in weights:
         raise ValueError(

@@ -41,6 +41,7 @@ from jaxpose.data.augment import BackgroundSource
 __all__ = [
     "SyntheticConfig",
     "builtin_object_set",
+    "compose_image",
     "ensure_dataset",
     "generate",
     "load_meshes",
@@ -234,12 +235,21 @@ def _image(rng, cfg: SyntheticConfig, meshes, diam, K, backgrounds: BackgroundSo
     rgb, depth, mask, visib = render_scene(
         meshes, idx, R, t, K, cfg.height, cfg.width, light, ambient, diffuse, cfg.max_objects
     )
-    bg = backgrounds(rng, cfg.height, cfg.width).astype(np.float32) / 255.0
+    bg = backgrounds(rng, cfg.height, cfg.width)
+    return compose_image(rng, rgb, mask, bg), idx + 1, R, t, mask, visib, depth
+
+
+def compose_image(
+    rng: np.random.Generator, rgb: np.ndarray, mask: np.ndarray, background: np.ndarray
+) -> np.ndarray:
+    """The camera image of a rendered scene: `render_scene`'s rgb (H, W, 3) float32 over the
+    background (H, W, 3) uint8 where no mask (n, H, W) covers it, a light blur (sigma 0.3-0.8
+    px) and sensor noise (sigma 0.01) drawn from rng -> uint8 (H, W, 3) RGB."""
+    bg = background.astype(np.float32) / 255.0
     img = np.where(mask.any(0)[..., None], rgb, bg)
     img = cv2.GaussianBlur(img, (0, 0), sigmaX=rng.uniform(0.3, 0.8))
     img += np.float32(0.01) * rng.standard_normal(img.shape, dtype=np.float32)
-    img = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    return img, idx + 1, R, t, mask, visib, depth
+    return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
 def generate(
