@@ -79,3 +79,77 @@ def time_calls(
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         cpus.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
     return Timings(np.asarray(walls), np.asarray(cpus))
+
+
+def add_learnability_args(parser: Any, score_every: int) -> None:
+    """The options the learnability benches share (`marn_learnability`, `ppn_learnability`)."""
+    parser.add_argument("--config", default="configs/tiny")
+    parser.add_argument("--minutes", type=float, default=30.0, help="training time budget")
+    parser.add_argument("--steps", type=int, default=0, help="stop after this many steps")
+    parser.add_argument("--score", choices=("val", "test"), default="val")
+    parser.add_argument("--val-scenes", type=int, default=1)
+    parser.add_argument("--score-every", type=int, default=score_every)
+    parser.add_argument("--score-images", type=int, default=32)
+    parser.add_argument("--window", type=int, default=50, help="steps per training row")
+    parser.add_argument("--out", default=None, help="JSON (default bench/results/...)")
+    parser.add_argument("overrides", nargs="*", help="config overrides section.field=value")
+
+
+@dataclasses.dataclass
+class Learnability:
+    """What a learnability bench trains and scores on: the objects and model of the config,
+    the loader of fresh augmented training batches, the held-out batches of 4 images, the
+    step count (`--steps`, else the config's) and the steps per epoch."""
+
+    objects: Any
+    model: Any
+    loader: Any
+    score_batches: list
+    n_steps: int
+    steps_per_epoch: int
+    meta: dict
+
+
+def learnability_setup(cfg: Any, args: Any) -> Learnability:
+    """The data of a learnability bench: `--score val` holds the last `--val-scenes` scenes of
+    the training split out (training leaves them), `--score test` scores the test split;
+    `--score-images` of them, in order."""
+    from jaxpose.checkpoints import total_steps
+    from jaxpose.config import to_dict
+    from jaxpose.data.bop import hold_out_scenes
+    from jaxpose.data.datasets import build_datasets, make_augment
+    from jaxpose.data.loader import Loader
+    from jaxpose.objective import device_batch
+    from jaxpose.objects import ObjectSet
+    from jaxpose.pipeline import PoseModel
+
+    train_ds, test_ds = build_datasets(cfg)
+    if args.score == "val":
+        train_ds, score_ds = hold_out_scenes(train_ds, args.val_scenes)
+    else:
+        score_ds = test_ds
+    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    loader = Loader(train_ds, cfg.train.batch_size, objects.num_classes, cfg.data.max_objects,
+                    seed=cfg.train.seed, augment=make_augment(cfg),
+                    num_workers=cfg.data.num_workers)  # fmt: skip
+    n_score = min(args.score_images, len(score_ds))
+    score_loader = Loader(score_ds, 4, objects.num_classes, cfg.data.max_objects, seed=0,
+                          shuffle=False, num_workers=0, drop_last=False)  # fmt: skip
+    score_batches = [
+        device_batch(b) for _, b in zip(range(-(-n_score // 4)), score_loader, strict=False)
+    ]
+    steps_per_epoch = max(len(loader), 1)
+    meta = {"config": args.config, "cfg": to_dict(cfg), "score": args.score,
+            "train_images": len(train_ds), "score_images": n_score,
+            "backend": jax.default_backend(), "device": device_name(),
+            "jax": jax.__version__}  # fmt: skip
+    return Learnability(
+        objects=objects,
+        model=model,
+        loader=loader,
+        score_batches=score_batches,
+        n_steps=args.steps or total_steps(cfg, steps_per_epoch),
+        steps_per_epoch=steps_per_epoch,
+        meta=meta,
+    )

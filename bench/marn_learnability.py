@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -30,21 +31,20 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxpose import losses
-from jaxpose.checkpoints import init_key, make_optimizer, total_steps
-from jaxpose.config import load_config, to_dict
-from jaxpose.data.bop import hold_out_scenes
-from jaxpose.data.datasets import build_datasets, make_augment
-from jaxpose.data.loader import Loader
-from jaxpose.objective import (
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import add_learnability_args, learnability_setup  # noqa: E402
+from jaxpose import losses  # noqa: E402
+from jaxpose.checkpoints import init_key, make_optimizer  # noqa: E402
+from jaxpose.config import load_config  # noqa: E402
+from jaxpose.objective import (  # noqa: E402
     compute_losses,
     device_batch,
     lambdas_for_epoch,
     orth_scale,
     training_perturbation,
 )
-from jaxpose.objects import ObjectSet
-from jaxpose.pipeline import PoseModel, refine
+from jaxpose.pipeline import PoseModel, refine  # noqa: E402
 
 
 def score_fn(model: PoseModel, iterations: int):
@@ -93,40 +93,19 @@ def score(run, marn_vars, objects, batches) -> dict:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default="configs/tiny")
-    parser.add_argument("--minutes", type=float, default=30.0, help="training time budget")
-    parser.add_argument("--steps", type=int, default=0, help="stop after this many steps")
-    parser.add_argument("--score", choices=("val", "test"), default="val")
-    parser.add_argument("--val-scenes", type=int, default=1)
-    parser.add_argument("--score-every", type=int, default=250)
-    parser.add_argument("--score-images", type=int, default=32)
+    add_learnability_args(parser, score_every=250)
     parser.add_argument("--iterations", type=int, default=2, help="iterations when scoring")
-    parser.add_argument("--window", type=int, default=50, help="steps per training row")
-    parser.add_argument("--out", default=None, help="JSON (default bench/results/...)")
-    parser.add_argument("overrides", nargs="*", help="config overrides section.field=value")
     args = parser.parse_args(argv)
     out = Path(args.out or f"bench/results/marn_learnability_{jax.default_backend()}.json")
 
     cfg = load_config(args.config, ["train.marn_gt_fraction=1.0", *args.overrides])
-    train_ds, test_ds = build_datasets(cfg)
-    if args.score == "val":
-        train_ds, score_ds = hold_out_scenes(train_ds, args.val_scenes)
-    else:
-        score_ds = test_ds
-    objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
-    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
-    loader = Loader(train_ds, cfg.train.batch_size, objects.num_classes, cfg.data.max_objects,
-                    seed=cfg.train.seed, augment=make_augment(cfg),
-                    num_workers=cfg.data.num_workers)  # fmt: skip
-    n_score = min(args.score_images, len(score_ds))
-    score_loader = Loader(score_ds, 4, objects.num_classes, cfg.data.max_objects, seed=0,
-                          shuffle=False, num_workers=0, drop_last=False)  # fmt: skip
-    score_batches = [
-        device_batch(b) for _, b in zip(range(-(-n_score // 4)), score_loader, strict=False)
-    ]
-
-    steps_per_epoch = max(len(loader), 1)
-    n_steps = args.steps or total_steps(cfg, steps_per_epoch)
+    setup = learnability_setup(cfg, args)
+    objects, model, loader = setup.objects, setup.model, setup.loader
+    score_batches, n_steps, steps_per_epoch = (
+        setup.score_batches,
+        setup.n_steps,
+        setup.steps_per_epoch,
+    )
     optimizer = make_optimizer(cfg, steps_per_epoch, "marn")
     variables = model.init(init_key(cfg.train.seed))
     opt_state = optimizer.init(variables["marn"]["params"])
@@ -149,10 +128,7 @@ def main(argv=None) -> None:
 
     run = score_fn(model, args.iterations)
     marn = variables["marn"]
-    meta = {"config": args.config, "cfg": to_dict(cfg), "score": args.score,
-            "train_images": len(train_ds), "score_images": n_score,
-            "backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
-            "jax": jax.__version__}  # fmt: skip
+    meta = setup.meta
     rows, scores, window = [], [], []
 
     def do_score(i: int, elapsed: float) -> None:
