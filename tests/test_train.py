@@ -235,13 +235,19 @@ def test_marn_overfits_one_batch(step_setup):
 # 2 simulated devices, no more than CI's cores: with 4 on 2 cores the step deadlocked in a
 # collective (CI, 2026-12-17: "Expected 4 threads to join the rendezvous", 0 % CPU; reproduced
 # here; presumably the devices waiting in it held the threads the others needed to reach it).
-# A device's thread can still wait minutes for a core, so the CPU collectives' 40 s default
-# timeouts (after which XLA aborts the process) are raised past any such stall.
+# With 2 it passed on idle machines, but deadlocked once on 2 cores loaded by a training run
+# (2026-12-17, fourth session): each device waited in a different all-gather of the same step
+# (op_id 1 and op_id 381), i.e. XLA CPU's thunk executor had started independent collectives
+# in different orders on the two devices, each holding one of the pool's two threads. That is
+# XLA's runtime, not the step under test, so a run that XLA aborts on a rendezvous timeout is
+# tried once more; the timeouts (XLA's default 40 s would abort a device thread that merely
+# waits for a core) are 150 s, so a deadlock costs minutes, not the CI's budget.
 SHARDING_XLA_FLAGS = (
     "--xla_force_host_platform_device_count=2"
-    " --xla_cpu_collective_timeout_seconds=300"
-    " --xla_cpu_collective_call_terminate_timeout_seconds=300"
+    " --xla_cpu_collective_timeout_seconds=150"
+    " --xla_cpu_collective_call_terminate_timeout_seconds=150"
 )
+RENDEZVOUS_ABORT = "Termination timeout for `"
 
 SHARDING_SCRIPT = textwrap.dedent(
     """
@@ -286,13 +292,17 @@ def sharded_losses(root):
 
 def test_sharded_step_matches_one_device(tiny_dataset_root):
     script = SHARDING_SCRIPT.format(tests=str(REPO / "tests"), root=str(tiny_dataset_root))
-    proc = subprocess.run(
-        [sys.executable, "-c", script],
-        env=subprocess_env(XLA_FLAGS=SHARDING_XLA_FLAGS),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    for attempt in range(2):  # once more only after XLA's own collective deadlock (above)
+        proc = subprocess.run(
+            [sys.executable, "-c", script],
+            env=subprocess_env(XLA_FLAGS=SHARDING_XLA_FLAGS),
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        if proc.returncode == 0 or RENDEZVOUS_ABORT not in proc.stderr:
+            break
+        print(f"attempt {attempt + 1}: XLA aborted on a collective rendezvous timeout")
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
     res = json.loads(line[len("RESULT ") :])
