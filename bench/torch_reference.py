@@ -313,7 +313,9 @@ def save(args, device: torch.device, rows: list[dict], comparison: list[dict] | 
 
 
 def _row_key(r: dict) -> tuple:
-    return (int(r["iterations"]), int(r["detections"]), int(r["batch"]), r["dtype"])
+    """(iterations, detections, batch, dtype, case): the case too, so that bench/fps.py's
+    tracking rows ("track T=2", MARN without PPN) never stand in for "full T=2"."""
+    return (int(r["iterations"]), int(r["detections"]), int(r["batch"]), r["dtype"], r["case"])
 
 
 def compare(torch_rows: list[dict], jax_rows: list[dict]) -> list[dict]:
