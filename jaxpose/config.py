@@ -292,6 +292,12 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("train.marn_gt_fraction must lie in [0, 1]")
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
+    if cfg.train.learning_rate <= 0 or cfg.train.ppn_learning_rate < 0:
+        raise ConfigError(
+            "train.learning_rate must be > 0 and train.ppn_learning_rate >= 0 (0: PPN at "
+            f"train.learning_rate), got {cfg.train.learning_rate} and "
+            f"{cfg.train.ppn_learning_rate}"
+        )
     m = cfg.model
     if min(m.ppn_width, m.marn_width) <= 0 or min(m.marn_pose_width, m.marn_flow_width) < 0:
         raise ConfigError(

@@ -54,6 +54,8 @@ def test_cpu_config_is_tiny_trained_longer():
         ("model.variant=5", r"model.variant: must be one of \(1, 2, 3, 4\), got 5"),
         ("pipeline.crop_size=100", "pipeline.crop_size must be a multiple of 64, got 100"),
         ("train.batch_size=0", "train.batch_size must be >= 1"),
+        ("train.learning_rate=0", r"train.learning_rate must be > 0 .*got 0.0 and 0.0"),
+        ("train.ppn_learning_rate=-1e-3", r"train.ppn_learning_rate >= 0 .*got 0.0003 and -0.001"),
         ("model.marn_width=0", r"model.\*_width must be > 0"),
         ("model.marn_pose_width=-1", r"model.marn_pose_width: >= 0"),
         ("train.steps", "override 'train.steps' is not of the form section.field=value"),
