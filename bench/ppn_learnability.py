@@ -16,8 +16,9 @@ in inference mode, with numbers that take detection apart:
 - conf obj / bg: mean confidence at the responsible cells / mean of the highest confidence
   elsewhere in the image (a flat map has the two equal);
 - the pose at the responsible cell (the oracle cell, as L_pose sees it): centre error (px in
-  the 416 input), depth error (% of t_z), rotation error (deg), ADD(-S) % (10 % of the
-  diameter) — whether the regression heads learn, apart from the confidence;
+  the 416 input), depth error (% of t_z), rotation error (deg), each the median over the
+  instances, and ADD(-S) % (10 % of the diameter): whether the regression heads learn,
+  apart from the confidence;
 - det ADD(-S) %: instances matched by a detection (as recall) whose pose passes ADD(-S).
 
     python bench/ppn_learnability.py --config configs/tiny --minutes 30 --score test
