@@ -130,6 +130,24 @@ def replicate(mesh: Mesh, tree: Any) -> Any:
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
 
 
+def jit_train_step(
+    model: PoseModel, optimizer: optax.GradientTransformation, seed: int, mesh: Mesh, donate=False
+):
+    """`make_train_step` jitted for `mesh` (batch from `shard_batch`, the rest `replicate`d).
+
+    The mesh is set while the step traces and runs, so the renderer renders each device's own
+    crops (`renderers.interop._per_shard`) rather than gathering the batch onto every device.
+    `donate`: the input state's buffers are reused for the output state.
+    """
+    step = jax.jit(make_train_step(model, optimizer, seed), donate_argnums=(0,) if donate else ())
+
+    def sharded_step(state: TrainState, objects: ObjectSet, batch, lambdas, flow_trainable):
+        with jax.set_mesh(mesh):
+            return step(state, objects, batch, lambdas, flow_trainable)
+
+    return sharded_step
+
+
 def check_workdir(workdir: Path) -> None:
     """Fail before training if the workdir cannot be written (permissions, full disk)."""
     if workdir.exists() and not workdir.is_dir():
@@ -359,7 +377,7 @@ def train_and_evaluate(
 
     objects_d = replicate(mesh, objects)
     state = replicate(mesh, state)
-    step_fn = jax.jit(make_train_step(model, optimizer, cfg.train.seed), donate_argnums=(0,))
+    step_fn = jit_train_step(model, optimizer, cfg.train.seed, mesh, donate=True)
     logger = Logger(workdir, start)
     progress: Any = _NoProgress()  # the bar opens after the first step, so its ETA skips compile
     last_eval: dict[str, Any] = {}

@@ -17,6 +17,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import warp as wp
+from jax.sharding import PartitionSpec
 
 from renderers import kernels
 
@@ -28,6 +29,7 @@ if wp.config.log_level == wp.LOG_INFO:  # Warp's default: a level the user chose
 
 _FAR = 3.0e38  # initial z-buffer value
 NO_CLIP = float("-inf")  # near plane that turns clipping off (see kernels.py)
+B, O = True, False  # `_per_shard`: an argument per crop (leads with B) or per object
 
 
 @functools.cache
@@ -37,15 +39,41 @@ def _ffi(name: str, num_outputs: int, in_out: tuple[str, ...] = ()):
     )
 
 
-def _by_platform(fn, *args):
-    """fn(*args, cpu=bool): Warp runs CPU kernels on one thread, so there each thread loops over
-    a whole row / mesh (no index unravelling per pixel, no atomics needed); on CUDA one thread
-    per pixel / triangle."""
-    return jax.lax.platform_dependent(
-        *args,
-        cpu=lambda *a: _as_tuple(fn(*a, cpu=True)),
-        default=lambda *a: _as_tuple(fn(*a, cpu=False)),
-    )
+def _by_platform(fn, args: tuple, batched: tuple[bool, ...]):
+    """fn(*args, cpu=bool) on each device's crops (`_per_shard`). Warp runs CPU kernels on one
+    thread, so there each thread loops over a whole row / mesh (no index unravelling per pixel,
+    no atomics needed); on CUDA one thread per pixel / triangle."""
+
+    def call(*a):
+        return jax.lax.platform_dependent(
+            *a,
+            cpu=lambda *b: _as_tuple(fn(*b, cpu=True)),
+            default=lambda *b: _as_tuple(fn(*b, cpu=False)),
+        )
+
+    return _per_shard(call, args, batched)
+
+
+def _per_shard(fn, args: tuple, batched: tuple[bool, ...]):
+    """fn(*args), run by each device on its slice of the crop axis B under a mesh.
+
+    XLA cannot split a custom call, so under a mesh (`jax.set_mesh`, as `jaxpose.train` sets
+    it) it would gather every batched input onto every device and render the whole batch there
+    (and on CPU, whose collectives hold a pool thread each, those gathers deadlocked the step).
+    Rendering is independent per crop, so each device renders its own: `batched[i]` says that
+    args[i] (an array or a tuple of arrays) leads with B, the others (meshes per object) are
+    replicated; every output leads with B. No mesh, one device, or B not a multiple of the
+    mesh size: a plain call.
+    """
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or mesh.size == 1:
+        return fn(*args)
+    num_b = next(a for a, b in zip(args, batched, strict=True) if b).shape[0]
+    if num_b % mesh.size:
+        return fn(*args)
+    crops = PartitionSpec(mesh.axis_names)
+    in_specs = tuple(crops if b else PartitionSpec() for b in batched)
+    return jax.shard_map(fn, in_specs=in_specs, out_specs=crops, check_vma=False)(*args)
 
 
 def _as_tuple(x):
@@ -86,7 +114,7 @@ def rasterize_ffi(
             zbuf, tri = call(*common, 1, mode, zbuf, tri, launch_dims=(num_b, num_f))
         return zbuf, tri
 
-    zbuf, tri = _by_platform(run, verts, hom, faces, obj_idx, cull)
+    zbuf, tri = _by_platform(run, (verts, hom, faces, obj_idx, cull), (B, B, O, B, B))
     return tri, zbuf
 
 
@@ -103,7 +131,8 @@ def interpolate_fwd_ffi(tri_id, verts, faces, obj_idx, attrs, hom=None):
             output_dims={"out": (*tri_id.shape, attrs.shape[2]), "depth": tri_id.shape},
         )  # fmt: skip
 
-    out, depth = _by_platform(run, tri_id, verts, hom, faces, obj_idx, attrs)
+    args = (tri_id, verts, hom, faces, obj_idx, attrs)
+    out, depth = _by_platform(run, args, (B, B, B, O, B, O))
     return out, depth
 
 
@@ -121,7 +150,8 @@ def interpolate_bwd_ffi(tri_id, verts, faces, obj_idx, attrs, g_out, g_depth, ho
             launch_dims=launch,
         )  # fmt: skip
 
-    g_verts, g_hom = _by_platform(run, tri_id, verts, hom, faces, obj_idx, attrs, g_out, g_depth)
+    args = (tri_id, verts, hom, faces, obj_idx, attrs, g_out, g_depth)
+    g_verts, g_hom = _by_platform(run, args, (B, B, B, O, B, O, B, B))
     return g_verts, g_hom
 
 
@@ -141,7 +171,7 @@ def shade_fwd_ffi(tri_id, verts, faces, obj_idx, mesh_args, light, shading, back
         )  # fmt: skip
 
     args = (tri_id, verts, hom, faces, obj_idx, mesh_args, light, shading, background)
-    rgb, depth = _by_platform(run, *args)
+    rgb, depth = _by_platform(run, args, (B, B, B, O, B, O, B, B, bool(bg_per_crop)))
     return rgb, depth
 
 
@@ -164,7 +194,7 @@ def shade_bwd_ffi(
         return g_verts, g_hom, jnp.sum(g_light, axis=(1, 2))
 
     args = (tri_id, verts, hom, faces, obj_idx, mesh_args, light, shading, g_rgb, g_depth)
-    g_verts, g_hom, g_light = _by_platform(run, *args)
+    g_verts, g_hom, g_light = _by_platform(run, args, (B, B, B, O, B, O, B, B, B, B))
     return g_verts, g_hom, g_light
 
 
@@ -185,7 +215,7 @@ def silhouette_pairs_ffi(
         )  # fmt: skip
 
     args = (tri_id, zbuf, verts, hom, faces, neighbors, opposite, obj_idx)
-    pair_t, pair_edge = _by_platform(run, *args)
+    pair_t, pair_edge = _by_platform(run, args, (B, B, B, B, O, O, O, B))
     return pair_t, pair_edge
 
 
@@ -200,7 +230,7 @@ def antialias_fwd_ffi(color, cov, pair_t, pair_edge):
             output_dims={"out_color": cov.shape, "out_cov": cov.shape},
         )  # fmt: skip
 
-    out_color, out_cov = _by_platform(run, color, cov, pair_t, pair_edge)
+    out_color, out_cov = _by_platform(run, (color, cov, pair_t, pair_edge), (B,) * 4)
     return out_color, out_cov
 
 
@@ -219,5 +249,5 @@ def antialias_bwd_ffi(color, cov, pair_t, pair_edge, verts, g_color, g_cov, hom=
         )  # fmt: skip
 
     args = (color, cov, pair_t, pair_edge, verts, hom, g_color, g_cov)
-    g_verts, g_hom, g_color, g_cov = _by_platform(run, *args)
+    g_verts, g_hom, g_color, g_cov = _by_platform(run, args, (B,) * 8)
     return g_verts, g_hom, g_color, g_cov

@@ -657,3 +657,82 @@ def test_render_bad_poses_under_jit_are_empty_and_finite(tiny_objects):
     covered = np.asarray((out.tri_id >= 0).sum(axis=(1, 2)))
     assert covered[0] > 100 and not covered[1:].any(), covered
     assert float(jnp.abs(out.rgb[1:]).max()) == 0.0
+
+
+def sharded_render_report() -> dict[str, float]:
+    """Run in a process with 2 host devices (test below): a batch rendered under a mesh, its
+    crops split over the devices, against the same batch rendered on one device."""
+    from jax.sharding import Mesh as DeviceMesh
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    meshes = stack_meshes(
+        [mesh_from_trimesh(_ellipsoid(2)), _textured_box(), mesh_from_trimesh(_ellipsoid(1))],
+        num_points=16,
+    )
+    report = {}
+    for num in (6, 3):  # 3 crops do not split over 2 devices: a plain call
+        obj = jnp.arange(num, dtype=jnp.int32) % 3
+        R, t = _pose_batch(num)
+        K = jnp.asarray(np.stack([_intrinsics(110.0, 20.0, 17.0)] * num))
+        target = render(meshes, obj, R, t + jnp.array([[0.002, -0.001, 0.003]]), K, 36, 40).rgb
+
+        def loss(R, t, obj=obj, K=K, target=target):
+            out = render(meshes, obj, R, t, K, height=36, width=40)
+            return jnp.sum((out.rgb - target) ** 2) + jnp.sum(out.mask), out
+
+        fn = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
+        (_, plain), g_plain = fn(R, t)
+        mesh = DeviceMesh(np.array(jax.devices()), ("data",))
+        split = NamedSharding(mesh, PartitionSpec("data"))
+        with jax.set_mesh(mesh):
+            args = [jax.device_put(x, split) if num % 2 == 0 else x for x in (R, t)]
+            (_, shard), g_shard = fn(*args)
+            hlo = fn.lower(*args).compile().as_text()
+        report[f"gathers_{num}"] = hlo.count(" all-gather(")
+        report[f"devices_{num}"] = len(shard.rgb.sharding.device_set)
+        report[f"per_device_{num}"] = int(f"f32[{num // 2},36,40]" in hlo)  # a custom call's B
+        for name in ("rgb", "depth", "mask"):
+            diff = jnp.abs(getattr(shard, name) - getattr(plain, name)).max()
+            report[f"{name}_{num}"] = float(diff)
+        report[f"grad_{num}"] = max(
+            float(jnp.abs(a - b).max() / jnp.abs(b).max())
+            for a, b in zip(g_shard, g_plain, strict=True)
+        )
+        report[f"tri_{num}"] = int(jnp.sum(shard.tri_id != plain.tri_id))
+    return report
+
+
+def test_sharded_render_splits_crops_over_devices():
+    """Under a mesh each device renders its own crops (the custom calls see B / 2 and nothing is
+    gathered); images and pose gradients equal the one-device render."""
+    import json
+    import subprocess
+    import sys
+    import textwrap
+
+    from conftest import REPO, subprocess_env
+
+    script = textwrap.dedent(
+        f"""
+        import json, sys
+        sys.path.insert(0, {str(REPO / "tests")!r})
+        from test_render import sharded_render_report
+        print("RESULT " + json.dumps(sharded_render_report()))
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script],
+        env=subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    rep = json.loads(line[len("RESULT ") :])
+    assert rep["gathers_6"] == 0 and rep["devices_6"] == 2 and rep["per_device_6"] == 1, rep
+    for num in (6, 3):
+        assert rep[f"tri_{num}"] == 0, rep
+        for name in ("rgb", "depth", "mask"):
+            assert rep[f"{name}_{num}"] < 1e-6, rep
+        assert rep[f"grad_{num}"] < 1e-5, rep

@@ -235,13 +235,15 @@ def test_marn_overfits_one_batch(step_setup):
 # 2 simulated devices, no more than CI's cores: with 4 on 2 cores the step deadlocked in a
 # collective (CI, 2026-12-17: "Expected 4 threads to join the rendezvous", 0 % CPU; reproduced
 # here; presumably the devices waiting in it held the threads the others needed to reach it).
-# With 2 it passed on idle machines, but deadlocked once on 2 cores loaded by a training run
-# (2026-12-17, fourth session): each device waited in a different all-gather of the same step
-# (op_id 1 and op_id 381), i.e. XLA CPU's thunk executor had started independent collectives
-# in different orders on the two devices, each holding one of the pool's two threads. That is
-# XLA's runtime, not the step under test, so a run that XLA aborts on a rendezvous timeout is
-# tried once more; the timeouts (XLA's default 40 s would abort a device thread that merely
-# waits for a core) are 150 s, so a deadlock costs minutes, not the CI's budget.
+# With 2 it still deadlocked (2026-12-17: in CI, both tries, and here on an idle machine): each
+# device waited in a different all-gather (op_id 1 and op_id 381), XLA CPU's thunk executor
+# having started independent collectives in different orders on the two devices, each holding
+# one of the pool's two threads. Those were 28 all-gathers of whole-batch inputs to the
+# renderer's custom calls, which XLA cannot split; the renderer now runs per device under the
+# step's mesh (`renderers.interop._per_shard`, `jaxpose.train.jit_train_step`); 8 smaller
+# ones are left (index gathers and their scatter-add adjoints). Should XLA still abort on a
+# rendezvous timeout, the run is tried once more; the timeouts (XLA's default 40 s would abort
+# a device thread that merely waits for a core) are 150 s, so a deadlock costs minutes.
 SHARDING_XLA_FLAGS = (
     "--xla_force_host_platform_device_count=2"
     " --xla_cpu_collective_timeout_seconds=150"
@@ -263,7 +265,7 @@ SHARDING_SCRIPT = textwrap.dedent(
 
 def sharded_losses(root):
     """Loss and gradient norm of one step on a mesh of 1 device and of all devices."""
-    from jaxpose.train import replicate, shard_batch
+    from jaxpose.train import jit_train_step, replicate, shard_batch
 
     cfg = load_config("configs/tiny", train_overrides(root, 1))
     ds = BopDataset(root, split="train")
@@ -275,10 +277,10 @@ def sharded_losses(root):
     batch = device_batch(next(iter(loader)))
     optimizer = make_optimizer(cfg, steps_per_epoch=1)
     state0 = create_train_state(model, optimizer, init_key(0))
-    step = jax.jit(make_train_step(model, optimizer, seed=0))
     out = {}
     for n in (1, len(jax.devices())):
         mesh = jax.sharding.Mesh(np.array(jax.devices()[:n]), ("data",))
+        step = jit_train_step(model, optimizer, seed=0, mesh=mesh)
         _, m = step(
             replicate(mesh, state0),
             replicate(mesh, objects),
