@@ -240,20 +240,35 @@ def conf_loss(
     lambda_noobj: float = 0.5,
     mask: ArrayLike | None = None,
 ) -> Array:
-    """L_conf: lambda-weighted squared error of the PPN confidences, mean over valid cells.
+    """L_conf = ||conf_gt - conf_pr||_2 (paper eq. L_PPN): the L2 norm of each image's whole
+    confidence grid error, lambda-weighted, mean over images.
 
-    conf_pr, conf_gt: `(B, S, S, C)` in [0, 1]; obj_cell_mask: same shape bool, True where the
-    cell holds the centre of an object of that class (weight lambda_obj, else lambda_noobj;
-    the paper uses 5 / 0.5 early in training, then 1 / 1). mask: optional validity mask
-    broadcastable to the cells (e.g. `(B, 1, 1, 1)` for padded images).
+    Per image sqrt(sum over cells of lambda (conf_gt - conf_pr)^2), lambda = lambda_obj where
+    the cell holds the centre of an object of that class, else lambda_noobj (the paper uses
+    5 / 0.5 early in training, then 1 / 1). A norm over the grid, not a mean over its cells:
+    the two object cells of an image weigh as much as at any grid size, not 1 / 500 of it.
+
+    conf_pr, conf_gt: `(..., S, S, C)` in [0, 1]; obj_cell_mask: same shape bool. mask:
+    optional validity mask broadcastable to the cells (e.g. `(B, 1, 1, 1)` for padded images);
+    invalid cells leave the sum, images without a valid cell leave the mean.
     """
     conf_pr, conf_gt = jnp.asarray(conf_pr), jnp.asarray(conf_gt)
     if conf_pr.shape != conf_gt.shape:
         raise ValueError(f"conf_gt: shape {conf_gt.shape} differs from conf_pr {conf_pr.shape}")
+    if conf_pr.ndim < 3:
+        raise ValueError(f"conf_pr: shape {conf_pr.shape} is not (..., S, S, C)")
     obj = jnp.broadcast_to(jnp.asarray(obj_cell_mask, bool), conf_pr.shape)
     w = jnp.where(obj, lambda_obj, lambda_noobj).astype(conf_pr.dtype)
-    err = w * jnp.square(conf_pr - conf_gt)
-    return _masked_mean(err, mask)
+    err = jnp.sqrt(w) * (conf_pr - conf_gt)
+    lead = conf_pr.shape[:-3]
+    if mask is None:
+        image_valid = None
+    else:
+        cells = jnp.broadcast_to(jnp.asarray(mask, bool), conf_pr.shape)
+        err = jnp.where(cells, err, 0.0)
+        image_valid = jnp.any(cells.reshape(*lead, -1), axis=-1)
+    per_image = safe_norm(err.reshape(*lead, -1), axis=-1)
+    return _masked_mean(per_image, image_valid)
 
 
 def orth_loss(attn: ArrayLike, mask: ArrayLike | None = None) -> Array:

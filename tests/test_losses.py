@@ -139,20 +139,34 @@ def test_pose_loss_auto_selects_per_instance_under_jit():
 
 
 def test_conf_loss_weights_and_mask():
+    """The paper's ||conf_gt - conf_pr||_2 per image (lambda-weighted), mean over images."""
     conf_pr = RNG.uniform(size=(2, 13, 13, 3)).astype(np.float32)
     conf_gt = np.zeros_like(conf_pr)
     obj = np.zeros(conf_pr.shape, bool)
     obj[0, 4, 5, 1] = obj[1, 7, 7, 2] = True
     conf_gt[obj] = 1.0
     w = np.where(obj, 5.0, 0.5)
-    ref = np.mean(w * (conf_pr - conf_gt) ** 2)
-    np.testing.assert_allclose(L.conf_loss(conf_pr, conf_gt, obj), ref, rtol=1e-5)
+    per_image = [np.sqrt(np.sum(w[i] * (conf_pr[i] - conf_gt[i]) ** 2)) for i in range(2)]
+    np.testing.assert_allclose(L.conf_loss(conf_pr, conf_gt, obj), np.mean(per_image), rtol=1e-5)
+    plain = [np.linalg.norm((conf_pr[i] - conf_gt[i]).ravel()) for i in range(2)]
     np.testing.assert_allclose(
-        L.conf_loss(conf_pr, conf_gt, obj, 1.0, 1.0), np.mean((conf_pr - conf_gt) ** 2), rtol=1e-5
+        L.conf_loss(conf_pr, conf_gt, obj, 1.0, 1.0), np.mean(plain), rtol=1e-5
     )
     img_mask = np.array([True, False]).reshape(2, 1, 1, 1)
-    ref0 = np.mean((w * (conf_pr - conf_gt) ** 2)[0])
-    np.testing.assert_allclose(L.conf_loss(conf_pr, conf_gt, obj, mask=img_mask), ref0, rtol=1e-5)
+    np.testing.assert_allclose(
+        L.conf_loss(conf_pr, conf_gt, obj, mask=img_mask), per_image[0], rtol=1e-5
+    )
+    # a mask over cells takes the masked cells out of the norm
+    cell_mask = np.ones(conf_pr.shape, bool)
+    cell_mask[:, :6] = False
+    ref_cells = np.mean([np.sqrt(np.sum((w * (conf_pr - conf_gt) ** 2)[i, 6:])) for i in range(2)])
+    np.testing.assert_allclose(
+        L.conf_loss(conf_pr, conf_gt, obj, mask=cell_mask), ref_cells, rtol=1e-5
+    )
+    # a perfect prediction: 0 with a finite (zero) gradient
+    g = jax.grad(lambda c: L.conf_loss(c, conf_gt, obj))(conf_gt)
+    assert float(L.conf_loss(conf_gt, conf_gt, obj)) == 0.0 and np.all(np.asarray(g) == 0.0)
+    assert float(L.conf_loss(conf_pr, conf_gt, obj, mask=np.zeros((2, 1, 1, 1), bool))) == 0.0
     with pytest.raises(ValueError, match="conf_gt"):
         L.conf_loss(conf_pr, conf_gt[:1], obj)
 
