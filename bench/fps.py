@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import compile_with_flops, device_name, time_calls  # noqa: E402
 from jaxpose.config import Config, override  # noqa: E402
 from jaxpose.data.bop import LINEMOD_K  # noqa: E402
+from jaxpose.models import common as model_common  # noqa: E402
 from jaxpose.objects import ObjectSet  # noqa: E402
 from jaxpose.pipeline import PoseModel, detect, estimate_poses  # noqa: E402
 
@@ -272,6 +273,7 @@ def save(args, rows):
         "warmup": args.warmup,
         "repeats": args.repeats,
         "renderer": "included (warp rasteriser + JAX shading)",
+        "matmul_conv_max_pixels": model_common.MATMUL_CONV_MAX_PIXELS,
     }
     out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
 
@@ -292,9 +294,17 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=30 if gpu else 3)
     parser.add_argument("--stages", action="store_true", help="also time render / crop / MARN")
     parser.add_argument(
+        "--matmul-conv-pixels",
+        type=int,
+        default=model_common.MATMUL_CONV_MAX_PIXELS,
+        help="CPU convs with at most this many output pixels run as a matmul (0: never; "
+        "jaxpose.models.common.cpu_conv)",
+    )
+    parser.add_argument(
         "--out", default=None, help="JSON path (default bench/results/fps_<backend>.json)"
     )
     args = parser.parse_args(argv)
+    model_common.MATMUL_CONV_MAX_PIXELS = args.matmul_conv_pixels
     if args.out is None:
         args.out = f"bench/results/fps_{jax.default_backend()}.json"
     print(f"device: {device_name()}, jax {jax.__version__}, input {HEIGHT}x{WIDTH}")

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxpose.models.common import MATMUL_CONV_MAX_PIXELS, cpu_conv
 from jaxpose.models.darknet import Darknet19Backbone, DarknetBatchNorm
 from jaxpose.models.flownet import FlowNetS
 from jaxpose.models.ppn import PPN
@@ -88,8 +89,10 @@ def test_flownet_batch_norm_mask_keeps_padded_samples_out_of_statistics():
     _, full = jax.jit(fn)(variables, x_r, x_im)
     for layer in ("conv1_bn", "conv6_1_bn"):
         got = masked["batch_stats"][layer]["mean"]
-        np.testing.assert_allclose(got, alone["batch_stats"][layer]["mean"], rtol=1e-4, atol=1e-6)
-        assert not np.allclose(got, full["batch_stats"][layer]["mean"], rtol=1e-4, atol=1e-6)
+        # atol 1e-5: on CPU conv6_1 (4 x 4 output) is a matmul, whose rounding varies with the
+        # batch size (1.2e-6 seen); the padded sample moves the mean by far more
+        np.testing.assert_allclose(got, alone["batch_stats"][layer]["mean"], rtol=1e-4, atol=1e-5)
+        assert not np.allclose(got, full["batch_stats"][layer]["mean"], rtol=1e-4, atol=1e-5)
 
 
 def test_darknet_backbone_and_ppn_shapes():
@@ -158,3 +161,39 @@ def test_bad_inputs_raise():
         PPN(2, width=1 / 32).init(key, jnp.zeros((1, 64, 64, 3), jnp.uint8))
     with pytest.raises(ValueError, match="reorg"):
         Darknet19Backbone(1 / 32, reorg="yolo").init(key, jnp.zeros((1, 64, 64, 3)))
+
+
+@pytest.mark.parametrize(
+    "side, cin, cout, k, stride, matmul",
+    [
+        (4, 16, 24, 3, 1, True),  # FlowNetS conv6_1's shape, scaled down
+        (13, 8, 8, 3, 1, True),  # PPN's grid
+        (9, 6, 10, 3, 2, True),
+        (13, 8, 4, 1, 1, True),
+        (7, 5, 6, 5, 1, True),
+        (15, 4, 4, 3, 1, False),  # 225 output pixels: the XLA conv
+    ],
+)
+def test_cpu_conv_equals_xla_conv(side, cin, cout, k, stride, matmul):
+    """cpu_conv (a matmul for small outputs on CPU) against lax.conv_general_dilated in
+    float64: values and gradients; the compiled CPU program has no convolution when it is a
+    matmul."""
+    rng = np.random.default_rng(side * 100 + k)
+    x = rng.normal(size=(2, side, side, cin))
+    w = rng.normal(size=(k, k, cin, cout)) / np.sqrt(k * k * cin)
+    pad = ((k // 2, k // 2), (k // 2, k // 2))
+    dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+    ref = lambda x, w: jax.lax.conv_general_dilated(x, w, (stride,) * 2, pad, dimension_numbers=dn)
+    ours = lambda x, w: cpu_conv(x, w, (stride,) * 2, pad, dimension_numbers=dn)
+    with jax.enable_x64(True):
+        x64, w64 = jnp.asarray(x), jnp.asarray(w)
+        np.testing.assert_allclose(jax.jit(ours)(x64, w64), ref(x64, w64), rtol=1e-12, atol=1e-12)
+        loss = lambda f: lambda x, w: jnp.sum(jnp.sin(f(x, w)))
+        g_ours = jax.jit(jax.grad(loss(ours), argnums=(0, 1)))(x64, w64)
+        g_ref = jax.grad(loss(ref), argnums=(0, 1))(x64, w64)
+        for a, b in zip(g_ours, g_ref, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    hlo = jax.jit(ours).lower(x.astype(np.float32), w.astype(np.float32)).compile().as_text()
+    ho = (side + 2 * (k // 2) - k) // stride + 1
+    assert (ho * ho <= MATMUL_CONV_MAX_PIXELS) == matmul
+    assert ("convolution(" not in hlo) == matmul

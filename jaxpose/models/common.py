@@ -38,6 +38,86 @@ def scaled(channels: int, width: float, multiple: int = 1) -> int:
     return max(multiple, n)
 
 
+# Convolutions whose output has at most this many pixels run as one matmul on CPU (below).
+MATMUL_CONV_MAX_PIXELS = 196  # 14 x 14: PPN's 13 x 13 grid, FlowNetS's and ResNet18's last stages
+_NHWC = ("NHWC", "HWIO", "NHWC")
+
+
+def cpu_conv(
+    lhs: jax.Array,
+    rhs: jax.Array,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count: int = 1,
+    precision=None,
+    preferred_element_type=None,
+) -> jax.Array:
+    """`lax.conv_general_dilated`, but on CPU a 2-D conv with a small output is one matmul.
+
+    XLA CPU's convolution is slow where the output has few pixels and the weights are large
+    (FlowNetS's conv6_1 at 4 x 4 x 1024, PPN's 3 x 3 x 1024 convs on the 13 x 13 grid): 1.7-2.9x
+    slower than the same conv written as strided slices of the padded input (im2col), one
+    matmul with the (kh kw C, O) kernel, which XLA runs through its dot kernels
+    (bench/NOTES.md, issue 18). Elsewhere (larger outputs, dilations, groups, other layouts,
+    other platforms) the plain XLA conv. Same sums in another order: float32 rounding apart,
+    the same values; differentiable like any jax.numpy code.
+    """
+
+    def xla(x, w):
+        return jax.lax.conv_general_dilated(
+            x,
+            w,
+            window_strides,
+            padding,
+            lhs_dilation,
+            rhs_dilation,
+            dimension_numbers,
+            feature_group_count,
+            precision=precision,
+            preferred_element_type=preferred_element_type,
+        )
+
+    if not _matmul_conv_applies(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
+                                dimension_numbers, feature_group_count):  # fmt: skip
+        return xla(lhs, rhs)
+    (kh, kw, c, o), (sh, sw) = rhs.shape, tuple(window_strides)
+
+    def as_matmul(x, w):
+        x = jnp.pad(x, ((0, 0), *padding, (0, 0)))
+        ho, wo = (x.shape[1] - kh) // sh + 1, (x.shape[2] - kw) // sw + 1
+        cols = [
+            x[:, i : i + sh * (ho - 1) + 1 : sh, j : j + sw * (wo - 1) + 1 : sw, :]
+            for i in range(kh)
+            for j in range(kw)
+        ]
+        patches = cols[0] if len(cols) == 1 else jnp.concatenate(cols, axis=-1)
+        return jnp.matmul(
+            patches, w.reshape(kh * kw * c, o), precision=precision,
+            preferred_element_type=preferred_element_type,
+        )  # fmt: skip
+
+    return jax.lax.platform_dependent(lhs, rhs, cpu=as_matmul, default=xla)
+
+
+def _matmul_conv_applies(lhs, rhs, strides, padding, lhs_dil, rhs_dil, dn, groups) -> bool:
+    if lhs.ndim != 4 or rhs.ndim != 4 or groups != 1 or isinstance(padding, str):
+        return False
+    if any(d != 1 for d in (*(lhs_dil or ()), *(rhs_dil or ()))):
+        return False
+    if dn is None or jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, dn) != (
+        jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC)
+    ):
+        return False
+    (kh, kw, _, _), (sh, sw) = rhs.shape, tuple(strides)
+    (p0, p1), (q0, q1) = padding
+    ho = (lhs.shape[1] + p0 + p1 - kh) // sh + 1
+    wo = (lhs.shape[2] + q0 + q1 - kw) // sw + 1
+    return ho * wo <= MATMUL_CONV_MAX_PIXELS
+
+
 def conv(
     features: int,
     kernel: int,
@@ -48,7 +128,8 @@ def conv(
     name: str,
     kernel_init: Any = KAIMING_NORMAL,
 ) -> nn.Conv:
-    """A k x k conv with torch-style symmetric padding (k - 1) // 2 and float32 params."""
+    """A k x k conv with torch-style symmetric padding (k - 1) // 2 and float32 params; small
+    outputs run as a matmul on CPU (`cpu_conv`)."""
     pad = (kernel - 1) // 2
     return nn.Conv(
         features,
@@ -59,6 +140,7 @@ def conv(
         dtype=dtype,
         param_dtype=jnp.float32,
         kernel_init=kernel_init,
+        conv_general_dilated=cpu_conv,
         name=name,
     )
 
