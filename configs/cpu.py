@@ -1,14 +1,16 @@
-"""An hour on 2 CPU cores: configs/tiny's nets and data, trained 30x longer.
+"""An hour on 2 CPU cores: configs/tiny's nets trained 30x longer, on 8x the images.
 
     python -m jaxpose.train --config configs/cpu --workdir runs/cpu
 
-`configs/tiny` (1/16-width PPN and MARN, MARN's pose block at 1/4 and an 8-channel embedding,
-64 x 64 zoom-in crops, the built-in synthetic set `data/synthetic_tiny_240`: 10 training
-scenes x 24 images and 2 held-out scenes at 240 x 320) for 5,000 steps of batch 2 (about 40
-passes over the 240 training images), a cosine schedule from Adam 3e-4 over those steps, and
-a stop after 55 minutes of training (`train.time_limit_s`) whatever the step; then the final
-checkpoint and the ADD(-S) / 2D-Proj table on all 48 held-out images. What one run gave, with
-its curves: docs/examples/README.md and bench/NOTES.md ("configs/cpu").
+`configs/tiny`'s nets (1/16-width PPN and MARN, MARN's pose block at 1/4 and an 8-channel
+embedding, 64 x 64 zoom-in crops) on the built-in synthetic set at 240 x 320 with 80 training
+scenes x 24 images instead of 10 (`data/synthetic_tiny_80`, generated on first use in about 2
+minutes; the 2 held-out scenes are drawn as for `configs/tiny`), for 5,000 steps of batch 2
+(about 5 passes over the 1,968 training images), a cosine schedule over those steps from Adam
+1e-3 for PPN and 3e-4 for MARN (`train.ppn_learning_rate`: PPN learns at 1e-3, MARN does not),
+and a stop after 55 minutes of training (`train.time_limit_s`) whatever the step; then the
+final checkpoint and the ADD(-S) / 2D-Proj table on all 48 held-out images. What one run
+gave, with its curves: docs/examples/README.md and bench/NOTES.md ("configs/cpu").
 """
 
 from jaxpose.config import Config, load_config, override
@@ -26,5 +28,8 @@ def get_config() -> Config:
             "train.eval_every": 5000,  # once, after the last step (0 would skip that too)
             "train.checkpoint_every": 500,
             "data.max_eval_images": 48,
+            "data.root": "data/synthetic_tiny_80",
+            "data.synthetic_scenes": 80,
+            "train.ppn_learning_rate": 1e-3,
         },
     )

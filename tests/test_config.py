@@ -17,7 +17,8 @@ def test_every_shipped_config_loads_and_validates(path):
 
 
 def test_cpu_config_is_tiny_trained_longer():
-    """configs/cpu changes only the schedule, the bookkeeping and the evaluation's size."""
+    """configs/cpu changes only the schedule, PPN's rate, the number of training scenes, the
+    bookkeeping and the evaluation's size."""
     tiny, cpu = to_dict(load_config("tiny")), to_dict(load_config("cpu"))
     changed = {
         f"{section}.{k}"
@@ -34,6 +35,9 @@ def test_cpu_config_is_tiny_trained_longer():
         "train.eval_every",
         "train.checkpoint_every",
         "data.max_eval_images",
+        "data.root",
+        "data.synthetic_scenes",
+        "train.ppn_learning_rate",
     }
 
 
