@@ -16,6 +16,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import warp as wp
 from jax.sharding import PartitionSpec
 
@@ -63,17 +64,22 @@ def _per_shard(fn, args: tuple, batched: tuple[bool, ...]):
     Rendering is independent per crop, so each device renders its own: `batched[i]` says that
     args[i] (an array or a tuple of arrays) leads with B, the others (meshes per object) are
     replicated; every output leads with B. No mesh, one device, or B not a multiple of the
-    mesh size: a plain call.
+    mesh size: a plain call (also inside a `shard_map` over the mesh: its axes are manual).
     """
     mesh = jax.sharding.get_abstract_mesh()
-    if mesh.empty or mesh.size == 1:
+    manual = set(getattr(mesh, "manual_axes", ()))
+    axes = () if mesh.empty else tuple(a for a in mesh.axis_names if a not in manual)
+    size = int(np.prod([mesh.shape[a] for a in axes]))
+    if size == 1:
         return fn(*args)
     num_b = next(a for a, b in zip(args, batched, strict=True) if b).shape[0]
-    if num_b % mesh.size:
+    if num_b % size:
         return fn(*args)
-    crops = PartitionSpec(mesh.axis_names)
+    crops = PartitionSpec(axes)
     in_specs = tuple(crops if b else PartitionSpec() for b in batched)
-    return jax.shard_map(fn, in_specs=in_specs, out_specs=crops, check_vma=False)(*args)
+    return jax.shard_map(
+        fn, in_specs=in_specs, out_specs=crops, axis_names=set(axes), check_vma=False
+    )(*args)
 
 
 def _as_tuple(x):

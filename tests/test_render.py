@@ -699,12 +699,29 @@ def sharded_render_report() -> dict[str, float]:
             for a, b in zip(g_shard, g_plain, strict=True)
         )
         report[f"tri_{num}"] = int(jnp.sum(shard.tri_id != plain.tri_id))
+    # inside the caller's own shard_map the mesh axes are manual: each device's plain render
+    obj = jnp.arange(6, dtype=jnp.int32) % 3
+    R, t = _pose_batch(6)
+    K = jnp.asarray(np.stack([_intrinsics(110.0, 20.0, 17.0)] * 6))
+    plain = render(meshes, obj, R, t, K, 36, 40).rgb
+    spec = PartitionSpec("data")
+    with jax.set_mesh(mesh):
+        inner = jax.jit(
+            jax.shard_map(
+                lambda o, R, t, K: render(meshes, o, R, t, K, 36, 40).rgb,
+                in_specs=spec,
+                out_specs=spec,
+                check_vma=False,
+            )
+        )(obj, R, t, K)
+    report["inner_rgb"] = float(jnp.abs(inner - plain).max())
     return report
 
 
 def test_sharded_render_splits_crops_over_devices():
     """Under a mesh each device renders its own crops (the custom calls see B / 2 and nothing is
-    gathered); images and pose gradients equal the one-device render."""
+    gathered); images and pose gradients equal the one-device render; so does a render inside
+    the caller's own shard_map."""
     import json
     import subprocess
     import sys
@@ -736,3 +753,4 @@ def test_sharded_render_splits_crops_over_devices():
         for name in ("rgb", "depth", "mask"):
             assert rep[f"{name}_{num}"] < 1e-6, rep
         assert rep[f"grad_{num}"] < 1e-5, rep
+    assert rep["inner_rgb"] < 1e-6, rep
