@@ -241,7 +241,14 @@ def test_marn_overfits_one_batch(step_setup):
 # one of the pool's two threads. Those were 28 all-gathers of whole-batch inputs to the
 # renderer's custom calls, which XLA cannot split; the renderer now runs per device under the
 # step's mesh (`renderers.interop._per_shard`, `jaxpose.train.jit_train_step`); 8 smaller
-# ones are left (index gathers and their scatter-add adjoints). Should XLA still abort on a
+# ones are left (index gathers and their scatter-add adjoints). The gradients' all-reduces
+# then deadlocked the same way in CI (op_id 72 against 90, both tries; not reproduced here):
+# on CPU every collective that waits holds a thread of XLA's intra-op pool, whose size is the
+# core count unless NPROC says otherwise (XLA's cpu_client.cc), so with 2 threads two devices
+# that start independent collectives in different orders wait for each other forever. NPROC
+# sets the pool's size (NPROC=64 gave 141 threads in the process, against 17); at 160 it
+# exceeds the 2 x 71 collectives of the step's two devices (63 all-reduces, 8 all-gathers),
+# so every one of them can wait while the others proceed. Should XLA still abort on a
 # rendezvous timeout, the run is tried once more; the timeouts (XLA's default 40 s would abort
 # a device thread that merely waits for a core) are 150 s, so a deadlock costs minutes.
 SHARDING_XLA_FLAGS = (
@@ -297,7 +304,7 @@ def test_sharded_step_matches_one_device(tiny_dataset_root):
     for attempt in range(2):  # once more only after XLA's own collective deadlock (above)
         proc = subprocess.run(
             [sys.executable, "-c", script],
-            env=subprocess_env(XLA_FLAGS=SHARDING_XLA_FLAGS),
+            env=subprocess_env(XLA_FLAGS=SHARDING_XLA_FLAGS, NPROC="160"),
             capture_output=True,
             text=True,
             timeout=600,
