@@ -248,9 +248,10 @@ def test_marn_overfits_one_batch(step_setup):
 # that start independent collectives in different orders wait for each other forever. NPROC
 # sets the pool's size (NPROC=64 gave 141 threads in the process, against 17); at 160 it
 # exceeds the 2 x 77 collectives of the step's two devices (63 all-reduces, 8 all-gathers, 6
-# collective-permutes), so every one of them can wait while the others proceed. Should XLA still abort on a
-# rendezvous timeout, the run is tried once more; the timeouts (XLA's default 40 s would abort
-# a device thread that merely waits for a core) are 150 s, so a deadlock costs minutes.
+# collective-permutes), so every one of them can wait while the others proceed. Should XLA
+# still abort on a rendezvous timeout, the run is tried once more; the timeouts (XLA's default
+# 40 s would abort a device thread that merely waits for a core) are 150 s, so a deadlock
+# costs minutes.
 SHARDING_XLA_FLAGS = (
     "--xla_force_host_platform_device_count=2"
     " --xla_cpu_collective_timeout_seconds=150"
