@@ -4,6 +4,8 @@ run folder and objects the tests share, and the helpers several test files use."
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -96,6 +98,59 @@ def subprocess_env(**extra) -> dict[str, str]:
     env["JAX_PLATFORMS"] = "cpu"
     env.update(extra)
     return env
+
+
+# 2 simulated devices, no more than CI's cores: with 4 on 2 cores test_train's sharded step
+# deadlocked in a collective (CI, 2026-12-17: "Expected 4 threads to join the rendezvous", 0 %
+# CPU; reproduced here; presumably the devices waiting in it held the threads the others
+# needed to reach it).
+# With 2 it still deadlocked (2026-12-17: in CI, both tries, and here on an idle machine): each
+# device waited in a different all-gather (op_id 1 and op_id 381), XLA CPU's thunk executor
+# having started independent collectives in different orders on the two devices, each holding
+# one of the pool's two threads. Those were 28 all-gathers of whole-batch inputs to the
+# renderer's custom calls, which XLA cannot split; the renderer now runs per device under the
+# step's mesh (`renderers.interop._per_shard`, `jaxpose.train.jit_train_step`); 8 smaller
+# ones are left (index gathers and their scatter-add adjoints). The gradients' all-reduces
+# then deadlocked the same way in CI (op_id 72 against 90, both tries; not reproduced here):
+# on CPU every collective that waits holds a thread of XLA's intra-op pool, whose size is the
+# core count unless NPROC says otherwise (XLA's cpu_client.cc), so with 2 threads two devices
+# that start independent collectives in different orders wait for each other forever. NPROC
+# sets the pool's size (NPROC=64 gave 141 threads in the process, against 17); at 160 it
+# exceeds the 2 x 77 collectives of the step's two devices (63 all-reduces, 8 all-gathers, 6
+# collective-permutes), so every one of them can wait while the others proceed. Should XLA
+# still abort on a rendezvous timeout, the run is tried once more; the timeouts (XLA's default
+# 40 s would abort a device thread that merely waits for a core) are 150 s, so a deadlock
+# costs minutes.
+TWO_DEVICE_XLA_FLAGS = (
+    "--xla_force_host_platform_device_count=2"
+    " --xla_cpu_collective_timeout_seconds=150"
+    " --xla_cpu_collective_call_terminate_timeout_seconds=150"
+)
+RENDEZVOUS_ABORT = "Termination timeout for `"
+
+
+def run_on_two_devices(module: str, function: str, *args: str) -> dict:
+    """`tests/<module>.py`'s `function(*args)` in a fresh process with 2 simulated CPU devices
+    (above: NPROC, timeouts, one more try only after XLA's rendezvous abort); its JSON result."""
+    code = (
+        f"import json, sys; sys.path.insert(0, {str(REPO / 'tests')!r}); "
+        f"from {module} import {function}; "
+        f"print('RESULT ' + json.dumps({function}(*{list(args)!r})))"
+    )
+    for attempt in range(2):
+        proc = subprocess.run(
+            [sys.executable, "-c", code],
+            env=subprocess_env(XLA_FLAGS=TWO_DEVICE_XLA_FLAGS, NPROC="160"),
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        if proc.returncode == 0 or RENDEZVOUS_ABORT not in proc.stderr:
+            break
+        print(f"attempt {attempt + 1}: XLA aborted on a collective rendezvous timeout")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT ") :])
 
 
 def random_like(abstract, key):

@@ -722,31 +722,9 @@ def test_sharded_render_splits_crops_over_devices():
     """Under a mesh each device renders its own crops (the custom calls see B / 2 and nothing is
     gathered); images and pose gradients equal the one-device render; so does a render inside
     the caller's own shard_map."""
-    import json
-    import subprocess
-    import sys
-    import textwrap
+    from conftest import run_on_two_devices
 
-    from conftest import REPO, subprocess_env
-
-    script = textwrap.dedent(
-        f"""
-        import json, sys
-        sys.path.insert(0, {str(REPO / "tests")!r})
-        from test_render import sharded_render_report
-        print("RESULT " + json.dumps(sharded_render_report()))
-        """
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", script],
-        env=subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
-    rep = json.loads(line[len("RESULT ") :])
+    rep = run_on_two_devices("test_render", "sharded_render_report")
     assert rep["gathers_6"] == 0 and rep["devices_6"] == 2 and rep["per_device_6"] == 1, rep
     for num in (6, 3):
         assert rep[f"tri_{num}"] == 0, rep

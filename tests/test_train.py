@@ -2,11 +2,9 @@
 the loss of one device, and a run killed with SIGKILL resumes to the same parameters as an
 uninterrupted one (bit for bit on CPU)."""
 
-import json
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 
 import jax
@@ -14,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from conftest import REPO, subprocess_env, train_overrides
+from conftest import REPO, run_on_two_devices, subprocess_env, train_overrides
 
 from jaxpose.checkpoints import create_train_state, init_key, make_optimizer, params_of
 from jaxpose.config import load_config, override
@@ -232,45 +230,6 @@ def test_marn_overfits_one_batch(step_setup):
     assert float(jax.jit(l_ref)(params)) < first / 3
 
 
-# 2 simulated devices, no more than CI's cores: with 4 on 2 cores the step deadlocked in a
-# collective (CI, 2026-12-17: "Expected 4 threads to join the rendezvous", 0 % CPU; reproduced
-# here; presumably the devices waiting in it held the threads the others needed to reach it).
-# With 2 it still deadlocked (2026-12-17: in CI, both tries, and here on an idle machine): each
-# device waited in a different all-gather (op_id 1 and op_id 381), XLA CPU's thunk executor
-# having started independent collectives in different orders on the two devices, each holding
-# one of the pool's two threads. Those were 28 all-gathers of whole-batch inputs to the
-# renderer's custom calls, which XLA cannot split; the renderer now runs per device under the
-# step's mesh (`renderers.interop._per_shard`, `jaxpose.train.jit_train_step`); 8 smaller
-# ones are left (index gathers and their scatter-add adjoints). The gradients' all-reduces
-# then deadlocked the same way in CI (op_id 72 against 90, both tries; not reproduced here):
-# on CPU every collective that waits holds a thread of XLA's intra-op pool, whose size is the
-# core count unless NPROC says otherwise (XLA's cpu_client.cc), so with 2 threads two devices
-# that start independent collectives in different orders wait for each other forever. NPROC
-# sets the pool's size (NPROC=64 gave 141 threads in the process, against 17); at 160 it
-# exceeds the 2 x 77 collectives of the step's two devices (63 all-reduces, 8 all-gathers, 6
-# collective-permutes), so every one of them can wait while the others proceed. Should XLA
-# still abort on a rendezvous timeout, the run is tried once more; the timeouts (XLA's default
-# 40 s would abort a device thread that merely waits for a core) are 150 s, so a deadlock
-# costs minutes.
-SHARDING_XLA_FLAGS = (
-    "--xla_force_host_platform_device_count=2"
-    " --xla_cpu_collective_timeout_seconds=150"
-    " --xla_cpu_collective_call_terminate_timeout_seconds=150"
-)
-RENDEZVOUS_ABORT = "Termination timeout for `"
-
-SHARDING_SCRIPT = textwrap.dedent(
-    """
-    import json, sys
-    import jax, numpy as np
-    from jax.sharding import Mesh
-    sys.path.insert(0, {tests!r})
-    from test_train import sharded_losses
-    print("RESULT " + json.dumps(sharded_losses({root!r})))
-    """
-)
-
-
 def sharded_losses(root):
     """Loss and gradient norm of one step on a mesh of 1 device and of all devices."""
     from jaxpose.train import jit_train_step, replicate, shard_batch
@@ -301,21 +260,7 @@ def sharded_losses(root):
 
 
 def test_sharded_step_matches_one_device(tiny_dataset_root):
-    script = SHARDING_SCRIPT.format(tests=str(REPO / "tests"), root=str(tiny_dataset_root))
-    for attempt in range(2):  # once more only after XLA's own collective deadlock (above)
-        proc = subprocess.run(
-            [sys.executable, "-c", script],
-            env=subprocess_env(XLA_FLAGS=SHARDING_XLA_FLAGS, NPROC="160"),
-            capture_output=True,
-            text=True,
-            timeout=600,
-        )
-        if proc.returncode == 0 or RENDEZVOUS_ABORT not in proc.stderr:
-            break
-        print(f"attempt {attempt + 1}: XLA aborted on a collective rendezvous timeout")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
-    res = json.loads(line[len("RESULT ") :])
+    res = run_on_two_devices("test_train", "sharded_losses", str(tiny_dataset_root))
     assert set(res) == {"1", "2"}
     for k in res["1"]:
         np.testing.assert_allclose(res["2"][k], res["1"][k], rtol=2e-4, err_msg=k)
