@@ -99,6 +99,12 @@ class LossConfig:
     lambda_noobj: float = 0.5
     lambda_switch_epoch: int = 10  # from this epoch on both lambdas are 1
     num_points: int = 10_000  # model points M for L_pose / L_ref
+    # L_pose as the paper writes it ("add": ADD(-S) of PPN's whole pose) or taken apart by
+    # component ("disentangled": rotation, image centre and depth each against the ground
+    # truth with the others exact, `losses.pose_loss_disentangled`), the rotation term
+    # weighted by pose_rot_weight
+    pose_form: str = "add"
+    pose_rot_weight: float = 1.0
     sym_chunk: int = 1024
     # Beyond the paper, for nets that start from random weights (0 = the paper's L_total):
     # L_update, supervision of MARN's raw outputs by the ideal update to the ground truth, and
@@ -298,6 +304,12 @@ def validate(cfg: Config) -> Config:
             f"train.learning_rate), got {cfg.train.learning_rate} and "
             f"{cfg.train.ppn_learning_rate}"
         )
+    if cfg.loss.pose_form not in ("add", "disentangled"):
+        raise ConfigError(
+            f"loss.pose_form must be 'add' or 'disentangled', got {cfg.loss.pose_form!r}"
+        )
+    if cfg.loss.pose_rot_weight < 0:
+        raise ConfigError(f"loss.pose_rot_weight must be >= 0, got {cfg.loss.pose_rot_weight}")
     m = cfg.model
     if min(m.ppn_width, m.marn_width) <= 0 or min(m.marn_pose_width, m.marn_flow_width) < 0:
         raise ConfigError(

@@ -29,6 +29,7 @@ __all__ = [
     "orth_loss",
     "pose_loss",
     "pose_loss_auto",
+    "pose_loss_disentangled",
     "pose_loss_sym",
     "ref_loss",
     "total_loss",
@@ -211,6 +212,38 @@ def pose_loss_auto(
     d_adds = adds_distance(R_pr, t_pr, R_gt, t_gt, points, point_mask, chunk_size)
     sym = jnp.broadcast_to(jnp.asarray(symmetric, bool), d_add.shape)
     return _masked_mean(jnp.where(sym, d_adds, d_add), mask)
+
+
+def pose_loss_disentangled(
+    R_pr: ArrayLike,
+    t_center: ArrayLike,
+    t_depth: ArrayLike,
+    R_gt: ArrayLike,
+    t_gt: ArrayLike,
+    points: ArrayLike,
+    symmetric: ArrayLike,
+    mask: ArrayLike | None = None,
+    point_mask: ArrayLike | None = None,
+    chunk_size: int | None = DEFAULT_CHUNK,
+) -> dict[str, Array]:
+    """L_pose taken apart by pose component (beyond the paper; CosyPose's disentangled loss),
+    scalar metres each: each term is the pose distance with one component predicted and the
+    others the ground truth's.
+
+    - "rot": ADD(-S) of (R_pr, t_gt), `pose_loss_auto` (symmetric instances ADD-S);
+    - "center": |t_center - t_gt|, t_center the translation of the predicted image centre at
+      the true depth (ADD with R_gt is exactly this distance);
+    - "depth": |t_depth - t_gt|, t_depth that of the true centre at the predicted depth.
+
+    R_pr, R_gt (..., 3, 3); t_* (..., 3); points (..., M, 3); symmetric, mask (...). With all
+    three correct the terms are 0 together with ADD; early in training they keep the large,
+    noisy rotation error of ADD from hiding the translation's gradient (issue 13).
+    """
+    t_gt = jnp.asarray(t_gt)
+    rot = pose_loss_auto(R_pr, t_gt, R_gt, t_gt, points, symmetric, mask, point_mask, chunk_size)
+    center = _masked_mean(safe_norm(jnp.asarray(t_center) - t_gt, axis=-1), mask)
+    depth = _masked_mean(safe_norm(jnp.asarray(t_depth) - t_gt, axis=-1), mask)
+    return {"rot": rot, "center": center, "depth": depth}
 
 
 def ref_loss(

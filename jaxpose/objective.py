@@ -35,13 +35,13 @@ from renderers import render
 
 def ppn_pose_at_cells(
     out: dict[str, jax.Array], K_416: jax.Array, t_gt: jax.Array, obj_idx: jax.Array
-) -> tuple[jax.Array, jax.Array]:
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """PPN's pose at the cell responsible for each ground-truth instance.
 
     out: PPN outputs (B, S, S, C, ...); K_416 (B, 3, 3); t_gt (B, O, 3); obj_idx (B, O).
     The responsible cell holds the projected object centre (`decode.center_to_cell`, the
     convention of the targets). Returns R (B, O, 3, 3), t (B, O, 3) in the camera of K_416
-    (the input camera).
+    (the input camera), and its parts: the centre (B, O, 2) px of the 416 input, t_z (B, O) m.
     """
     s = out["conf"].shape[1]
     c_px, _ = geometry.center_from_translation(t_gt, K_416[:, None])
@@ -51,8 +51,47 @@ def ppn_pose_at_cells(
     quat = out["quat"][b, i, j, obj_idx].astype(jnp.float32)
     offset = out["offset"][b, i, j, obj_idx].astype(jnp.float32)
     t_z = out["t_z_m"][b, i, j, obj_idx].astype(jnp.float32)
-    R, t, _ = decode.pose_at_cell(quat, offset, t_z, cell_ij, K_416[:, None], s, PPN_INPUT)
-    return R, t
+    R, t, center = decode.pose_at_cell(quat, offset, t_z, cell_ij, K_416[:, None], s, PPN_INPUT)
+    return R, t, center, t_z
+
+
+def ppn_pose_loss(
+    R: jax.Array,
+    t: jax.Array,
+    center: jax.Array,
+    t_z: jax.Array,
+    K_416: jax.Array,
+    R_gt: jax.Array,
+    t_gt: jax.Array,
+    points: jax.Array,
+    symmetric: jax.Array,
+    valid: jax.Array,
+    cfg: Config,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L_pose of PPN's poses at the responsible cells (`ppn_pose_at_cells`: R, t, center,
+    t_z; K_416 (B, 3, 3); the rest (B, O, ...)) in the form `loss.pose_form` names, and the
+    disentangled form's terms (empty for "add")."""
+    lc = cfg.loss
+    if lc.pose_form == "add":
+        L = losses.pose_loss_auto(
+            R, t, R_gt, t_gt, points, symmetric, mask=valid, chunk_size=lc.sym_chunk
+        )
+        return L, {}
+    K = K_416[:, None]
+    c_gt, z_gt = geometry.center_from_translation(t_gt, K)
+    parts = losses.pose_loss_disentangled(
+        R,
+        geometry.translation_from_center(center, z_gt, K),
+        geometry.translation_from_center(c_gt, t_z, K),
+        R_gt,
+        t_gt,
+        points,
+        symmetric,
+        mask=valid,
+        chunk_size=lc.sym_chunk,
+    )
+    L = lc.pose_rot_weight * parts["rot"] + parts["center"] + parts["depth"]
+    return L, {f"L_pose_{k}": jax.lax.stop_gradient(v) for k, v in parts.items()}
 
 
 def training_perturbation(
@@ -140,9 +179,9 @@ def compute_losses(
 
     image_416, K_416 = prepare_ppn_input(images, K)
     out, ppn_vars = _apply_train(model.ppn, variables["ppn"], image_416, train)
-    R_ppn, t_ppn = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
-    L_pose = losses.pose_loss_auto(
-        R_ppn, t_ppn, R_gt, t_gt, points, symmetric, mask=valid, chunk_size=lc.sym_chunk
+    R_ppn, t_ppn, c_ppn, z_ppn = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
+    L_pose, pose_parts = ppn_pose_loss(
+        R_ppn, t_ppn, c_ppn, z_ppn, K_416, R_gt, t_gt, points, symmetric, valid, cfg
     )
     L_conf = losses.conf_loss(
         out["conf"].astype(jnp.float32),
@@ -201,6 +240,7 @@ def compute_losses(
         }
     else:
         diagnostics = {}
+    diagnostics |= pose_parts  # not part of L_total either
     total, terms = losses.total_loss(
         terms,
         alpha=lc.alpha,

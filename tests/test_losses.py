@@ -138,6 +138,32 @@ def test_pose_loss_auto_selects_per_instance_under_jit():
         np.testing.assert_allclose(L.ref_loss(R_it, t_it, R_gt, t_gt, pts, sym), want, rtol=1e-10)
 
 
+def test_pose_loss_disentangled_matches_numpy_and_adds_up_to_zero_only_at_the_truth():
+    R_pr, t_pr, R_gt, t_gt, pts = _case(B=4, M=20)
+    t_c, t_z = t_pr + 0.01, t_pr - 0.02  # any two translations stand in for the two parts
+    sym = np.array([True, False, False, True])
+    mask = np.array([True, True, False, True])
+    rot = np.where(
+        sym,
+        _np_adds(R_pr, t_gt, R_gt, t_gt, pts).mean(1),
+        _np_add(R_pr, t_gt, R_gt, t_gt, pts).mean(1),
+    )
+    with jax.enable_x64(True):
+        got = jax.jit(L.pose_loss_disentangled)(R_pr, t_c, t_z, R_gt, t_gt, pts, sym, mask)
+        np.testing.assert_allclose(got["rot"], rot[mask].mean(), rtol=1e-10)
+        # with the rotation exact, ADD is the translation's distance: the centre / depth terms
+        add_c = _np_add(R_gt, t_c, R_gt, t_gt, pts).mean(1)
+        np.testing.assert_allclose(got["center"], add_c[mask].mean(), rtol=1e-10)
+        add_z = np.linalg.norm(t_z - t_gt, axis=-1)
+        np.testing.assert_allclose(got["depth"], add_z[mask].mean(), rtol=1e-10)
+        exact = L.pose_loss_disentangled(R_gt, t_gt, t_gt, R_gt, t_gt, pts, sym)
+        assert all(float(v) < 1e-6 for v in exact.values())
+        g = jax.grad(
+            lambda t: L.pose_loss_disentangled(R_gt, t, t_gt, R_gt, t_gt, pts, sym)["center"]
+        )(jnp.asarray(t_gt))
+        assert np.isfinite(np.asarray(g)).all()  # safe norm at zero distance
+
+
 def test_conf_loss_weights_and_mask():
     """The paper's ||conf_gt - conf_pr||_2 per image (lambda-weighted), mean over images."""
     conf_pr = RNG.uniform(size=(2, 13, 13, 3)).astype(np.float32)

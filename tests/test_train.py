@@ -24,6 +24,7 @@ from jaxpose.objective import (
     lambdas_for_epoch,
     marn_training_inputs,
     ppn_pose_in_range,
+    ppn_pose_loss,
 )
 from jaxpose.objects import ObjectSet
 from jaxpose.pipeline import PoseModel
@@ -142,6 +143,54 @@ def test_ref_loss_gradient_reaches_ppn_and_matches_finite_differences(step_setup
         fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
         print(f"h {h:g}: directional derivative analytic {analytic:.6g}, central {fd:.6g}")
         np.testing.assert_allclose(analytic, fd, rtol=0.05, atol=1e-4)
+
+
+def test_ppn_pose_loss_disentangled_parts_match_numpy_back_projection():
+    rng = np.random.default_rng(3)
+    B, O, M = 2, 2, 30
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(B * O, random_state=1).as_matrix().reshape(B, O, 3, 3)
+    R_gt = Rotation.random(B * O, random_state=2).as_matrix().reshape(B, O, 3, 3)
+    K = np.array([[[300.0, 0, 200], [0, 310, 210], [0, 0, 1]]] * B)
+    t_gt = np.stack(
+        [
+            rng.uniform(-0.2, 0.2, (B, O)),
+            rng.uniform(-0.2, 0.2, (B, O)),
+            rng.uniform(0.5, 1.2, (B, O)),
+        ],
+        -1,
+    )
+    center = rng.uniform(50, 350, (B, O, 2))
+    t_z = rng.uniform(0.5, 1.2, (B, O))
+    pts = rng.normal(size=(B, O, M, 3)) * 0.03
+    sym = np.zeros((B, O), bool)
+    valid = np.array([[True, False], [True, True]])
+    f, p = np.array([300.0, 310.0]), np.array([200.0, 210.0])
+    t = np.concatenate([(center - p) / f * t_z[..., None], t_z[..., None]], -1)
+    c_gt = t_gt[..., :2] / t_gt[..., 2:] * f + p
+    t_c = np.concatenate([(center - p) / f * t_gt[..., 2:], t_gt[..., 2:]], -1)
+    t_d = np.concatenate([(c_gt - p) / f * t_z[..., None], t_z[..., None]], -1)
+    posed = lambda R_, t_: np.einsum("boij,bomj->bomi", R_, pts) + t_[..., None, :]  # noqa: E731
+    add = lambda R_, t_: np.linalg.norm(posed(R_, t_) - posed(R_gt, t_gt), axis=-1).mean(-1)  # noqa: E731
+    cfg = load_config("configs/tiny")
+    dis = override(cfg, **{"loss.pose_form": "disentangled", "loss.pose_rot_weight": 0.5})
+    with jax.enable_x64(True):
+        args = (R, t, center, t_z, K, R_gt, t_gt, pts, sym, valid)
+        L_add, parts = ppn_pose_loss(*args, cfg)
+        assert parts == {}
+        np.testing.assert_allclose(L_add, add(R, t)[valid].mean(), rtol=1e-9)
+        L_dis, parts = ppn_pose_loss(*args, dis)
+        want = {"rot": add(R, t_gt), "center": add(R_gt, t_c), "depth": add(R_gt, t_d)}
+        for k, v in want.items():
+            np.testing.assert_allclose(parts[f"L_pose_{k}"], v[valid].mean(), rtol=1e-9)
+        np.testing.assert_allclose(
+            L_dis,
+            0.5 * want["rot"][valid].mean()
+            + want["center"][valid].mean()
+            + want["depth"][valid].mean(),
+            rtol=1e-9,
+        )
 
 
 def test_ppn_poses_enter_marn_training_only_within_the_perturbation_range():
