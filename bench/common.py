@@ -13,6 +13,8 @@ from typing import Any, Literal
 import jax
 import numpy as np
 
+from jaxpose import compile_options
+
 
 def device_name(cpu_count: Literal["devices", "cores"] = "devices") -> str:
     """JAX's first device: its kind on GPU; on CPU the processor and JAX's device count, or the
@@ -30,7 +32,7 @@ def compile_with_flops(fn: Callable, args: Sequence[Any]) -> tuple[Callable, flo
     """jit(fn) compiled for `args`: (compiled, compile seconds, XLA's FLOPs or None where the
     backend gives no cost analysis; a multiply-add counts 2, a loop body once)."""
     t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
+    compiled = compile_options.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
     flops = None
     try:

@@ -36,7 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import device_name, time_calls  # noqa: E402
-from jaxpose import metrics  # noqa: E402
+from jaxpose import compile_options, metrics  # noqa: E402
 from jaxpose.checkpoints import load_trained  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.data.datasets import build_datasets  # noqa: E402
@@ -105,7 +105,7 @@ def refined_by_marn(
     3) float [0, 1], each instance's own."""
     cfg, variables, objects, _, _ = load_trained(run)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
-    fn = jax.jit(
+    fn = compile_options.jit(
         lambda img, K, R0, t0, o: refine(
             model, variables["marn"], objects, img, K, R0, t0, o, iterations
         )
@@ -138,7 +138,7 @@ def fitter(steps: int, learning_rate: float, with_mask: bool = True):
     """jit(fit_pose) for `steps`, the weights as arguments (one compile for the settings with
     the observed mask; without it (`with_mask=False`) the mask argument and weight are unused)."""
 
-    @jax.jit
+    @compile_options.jit
     def fit(objects, obj_idx, R0, t0, K, image, mask, w_mask, w_rgb):
         obs = Observation(image=image, mask=mask if with_mask else None)
         weights = {"mask": w_mask, "rgb": w_rgb} if with_mask else {"rgb": w_rgb}

@@ -34,7 +34,7 @@ import optax
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import add_learnability_args, learnability_setup  # noqa: E402
-from jaxpose import losses  # noqa: E402
+from jaxpose import compile_options, losses  # noqa: E402
 from jaxpose.checkpoints import init_key, make_optimizer  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.objective import (  # noqa: E402
@@ -50,7 +50,7 @@ from jaxpose.pipeline import PoseModel, refine  # noqa: E402
 def score_fn(model: PoseModel, iterations: int):
     """jitted (marn_vars, objects, batch, key) -> per-stage ADD(-S) (T + 1, N) m, valid (N,)."""
 
-    @jax.jit
+    @compile_options.jit
     def run(marn_vars, objects, batch, key):
         obj_idx, R, t = batch["obj_idx"], batch["R"], batch["t"]
         diameter = objects.meshes.diameter[obj_idx]
@@ -110,7 +110,7 @@ def main(argv=None) -> None:
     variables = model.init(init_key(cfg.train.seed))
     opt_state = optimizer.init(variables["marn"]["params"])
 
-    @jax.jit
+    @compile_options.jit
     def step(marn, opt_state, batch, i):
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), i)
 

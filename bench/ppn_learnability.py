@@ -44,7 +44,7 @@ import optax
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import add_learnability_args, learnability_setup  # noqa: E402
-from jaxpose import decode, geometry, losses  # noqa: E402
+from jaxpose import compile_options, decode, geometry, losses  # noqa: E402
 from jaxpose.checkpoints import init_key, make_optimizer  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.objective import (  # noqa: E402
@@ -59,7 +59,7 @@ from jaxpose.pipeline import PPN_INPUT, PoseModel, detect, prepare_ppn_input  # 
 def score_fn(model: PoseModel):
     """jitted (variables, objects, batch) -> per-instance numbers (B, O) of one batch."""
 
-    @jax.jit
+    @compile_options.jit
     def run(variables, objects, batch):
         obj_idx, R_gt, t_gt, valid = batch["obj_idx"], batch["R"], batch["t"], batch["obj_valid"]
         image_416, K_416 = prepare_ppn_input(batch["image"], batch["K"])
@@ -79,7 +79,7 @@ def score_fn(model: PoseModel):
         conf_bg = others.max(-1)
         top1 = conf_obj > conf_bg
         # the pose at the oracle cell
-        R_c, t_c = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
+        R_c, t_c, _, _ = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
         c_pr, _ = geometry.center_from_translation(t_c, K_416[:, None])
         centre_px = jnp.linalg.norm(c_pr - c_gt, axis=-1)
         depth_pct = 100.0 * jnp.abs(t_c[..., 2] - t_gt[..., 2]) / jnp.maximum(t_gt[..., 2], 1e-6)
@@ -161,7 +161,7 @@ def main(argv=None) -> None:
     variables = model.init(init_key(cfg.train.seed))
     opt_state = optimizer.init(variables["ppn"]["params"])
 
-    @jax.jit
+    @compile_options.jit
     def step(ppn, opt_state, batch, lambdas):
         def loss_fn(params):
             v = {**variables, "ppn": {**ppn, "params": params}}

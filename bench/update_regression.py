@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxpose import supervision
+from jaxpose import compile_options, supervision
 from jaxpose.checkpoints import init_key
 from jaxpose.config import load_config, to_dict
 from jaxpose.data.bop import hold_out_scenes
@@ -101,7 +101,7 @@ def main(argv=None) -> None:
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     meshes = objects.meshes
 
-    @jax.jit
+    @compile_options.jit
     def cut(batch, key):
         obj_idx, R, t = batch["obj_idx"], batch["R"], batch["t"]
         n = obj_idx.size
@@ -201,7 +201,7 @@ def main(argv=None) -> None:
             rot_weight=rot_weight,
         )
 
-    @jax.jit
+    @compile_options.jit
     def step(variables, opt_state, d):
         def f(params):
             out, new = apply_module(
@@ -217,7 +217,7 @@ def main(argv=None) -> None:
             value,
         )
 
-    @jax.jit
+    @compile_options.jit
     def errors(variables, d):
         out, _ = apply_module(net, variables, d["render"], d["real"], train=False)
         identity = {

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from jaxpose.checkpoints import load_trained
+    from jaxpose.compile_options import compiler_options
     from jaxpose.config import load_config
     from jaxpose.fit import FitResult, Observation, fit_pose
     from jaxpose.objects import ObjectSet
@@ -29,6 +30,7 @@ __all__ = [
     "Observation",
     "PoseModel",
     "TrackState",
+    "compiler_options",
     "fit_pose",
     "init_state",
     "load_config",
@@ -43,6 +45,7 @@ _HOME = {
     "Observation": "jaxpose.fit",
     "PoseModel": "jaxpose.pipeline",
     "TrackState": "jaxpose.track",
+    "compiler_options": "jaxpose.compile_options",
     "fit_pose": "jaxpose.fit",
     "init_state": "jaxpose.track",
     "load_config": "jaxpose.config",

@@ -42,7 +42,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxpose import metrics
+from jaxpose import compile_options, metrics
 from jaxpose.bop_results import BopEstimate, result_filename, write_bop_results
 from jaxpose.checkpoints import load_trained
 from jaxpose.objective import training_perturbation
@@ -293,7 +293,7 @@ def evaluate_dataset(
 
 @functools.cache
 def _jitted_perturb_and_refine(model: PoseModel, iterations: int):
-    @jax.jit
+    @compile_options.jit
     def run(marn_vars, objects, image, K, R, t, obj_idx, key):
         diameter = objects.meshes.diameter[obj_idx]
         R0, t0 = training_perturbation(key, R, t, diameter, model.cfg)

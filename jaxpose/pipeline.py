@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxpose import crops, decode, geometry
+from jaxpose import compile_options, crops, decode, geometry
 from jaxpose.config import Config
 from jaxpose.decode import PPN_INPUT
 from jaxpose.fit import Observation, fit_pose
@@ -567,7 +567,7 @@ def jitted_estimator(
     estimate = estimate_with_records if with_records else estimate_poses
     options = {k: (dict(v) if k == "weights" else v) for k, v in fit_options}
 
-    @jax.jit
+    @compile_options.jit
     def run(variables, objects, K, images, depth=None):
         images = as_float_images(images)
         K_b = jnp.broadcast_to(K, (images.shape[0], 3, 3))

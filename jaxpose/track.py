@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxpose import crops
+from jaxpose import compile_options, crops
 from jaxpose.config import Config
 from jaxpose.decode import Detections
 from jaxpose.fit import Observation, crop_observation, normalize_brightness
@@ -358,7 +358,7 @@ def jitted_tracker(
     model and setting (hashable arguments, as `pipeline.jitted_estimator`)."""
     options = {k: (dict(v) if k == "weights" else v) for k, v in fit_options}
 
-    @jax.jit
+    @compile_options.jit
     def run(variables, objects, K, state, frame, depth=None):
         frame = as_float_images(frame)
         return track_step(

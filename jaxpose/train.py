@@ -46,6 +46,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxpose import compile_options
 from jaxpose.checkpoints import (
     CheckpointIO,
     TrainState,
@@ -139,7 +140,9 @@ def jit_train_step(
     crops (`renderers.interop._per_shard`) rather than gathering the batch onto every device.
     `donate`: the input state's buffers are reused for the output state.
     """
-    step = jax.jit(make_train_step(model, optimizer, seed), donate_argnums=(0,) if donate else ())
+    step = compile_options.jit(
+        make_train_step(model, optimizer, seed), donate_argnums=(0,) if donate else ()
+    )
 
     def sharded_step(state: TrainState, objects: ObjectSet, batch, lambdas, flow_trainable):
         with jax.set_mesh(mesh):
