@@ -79,6 +79,9 @@ class PipelineConfig:
     max_detections: int = 4
     stop_gradient_render: bool = False  # DeepIM-style: no gradient through the render
     stop_gradient_iterations: bool = False  # cut the gradient between refinement iterations
+    # the refinement scan unrolled into straight-line code: inside XLA CPU's while loop the
+    # convolutions' gradients keep layouts that run 5-11x slower (bench/NOTES.md, issue 18)
+    unroll_iterations: bool = True
     dc_scale_px: float = 10.0  # MARN centre head output unit, crop pixels
     dt_z_scale_m: float = 0.05  # MARN depth head output unit, metres (fixed crops)
     dz_log_scale: float = 0.1  # MARN depth head output unit, log depth ratio (zoom crops)

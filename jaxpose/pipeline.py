@@ -354,8 +354,11 @@ def refine(
         )
         return (R_new, t_new, variables), (R_new, t_new, record)
 
+    # unrolled: straight-line code without a while loop (unroll > length: JAX keeps the loop
+    # for unroll=True at length 1)
+    unroll = iterations + 1 if p.unroll_iterations else 1
     (_, _, marn_variables), (R_seq, t_seq, records) = jax.lax.scan(
-        step, (R0, t0, marn_variables), None, length=iterations
+        step, (R0, t0, marn_variables), None, length=iterations, unroll=unroll
     )
     # (T, B, D, ...) -> (N, T + 1, ...)
     R_iters = jnp.concatenate([R0[None], R_seq], axis=0).reshape(iterations + 1, n, 3, 3)

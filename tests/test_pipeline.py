@@ -178,6 +178,48 @@ def test_refinement_gradient_matches_finite_differences(setup):
             np.testing.assert_allclose(g[axis], float(fd), rtol=0.05, atol=2e-3)
 
 
+def test_unrolled_refinement_equals_the_scan_loop_in_values_and_gradients(setup):
+    """`pipeline.unroll_iterations` (the default) changes how XLA runs the iterations, not
+    what they give: poses and the gradient into the start pose equal the rolled loop's, and
+    the unrolled program has no while loop (at 1 iteration too, where JAX keeps the loop for
+    `unroll=True`)."""
+    cfg, ds, objects, model, variables, images = setup
+    sample = ds[0]
+    images_f = jnp.asarray(images[:1], jnp.float32) / 255.0
+    K = jnp.asarray(sample.K)[None]
+    obj_idx = jnp.asarray([[ds.obj_index(int(sample.instances.obj_id[0]))]], jnp.int32)
+    R_gt, t_gt = jnp.asarray(sample.instances.R[:1]), jnp.asarray(sample.instances.t[:1])
+    R0 = R_gt[None] @ geometry.axis_angle_to_rotmat(jnp.array([0.1, -0.05, 0.08]))
+    t0 = (t_gt + jnp.array([[0.01, -0.008, 0.03]]))[None]
+    out = {}
+    for unroll in (True, False):
+        m = PoseModel(cfg=override(cfg, **{"pipeline.unroll_iterations": unroll}),
+                      num_classes=model.num_classes)  # fmt: skip
+        for iterations in (1, 2):
+
+            def loss(t, m=m, iterations=iterations):
+                ref = refine(m, variables["marn"], objects, images_f, K, R0, t, obj_idx,
+                             iterations)  # fmt: skip
+                return jnp.sum(ref.t_iters[:, -1] ** 2) + jnp.sum(ref.R_iters[:, -1]), ref
+
+            f = jax.jit(jax.value_and_grad(loss, has_aux=True))
+            (value, ref), grad = f(t0)
+            out[unroll, iterations] = (value, ref.R_iters, ref.t_iters, grad)
+            hlo = f.lower(t0).as_text()
+            assert ("stablehlo.while" in hlo) == (not unroll)
+    for iterations in (1, 2):
+        # float32 rounding in another order (2e-5 in the second iteration's rotation here)
+        *values, grad = out[True, iterations]
+        *want, grad_want = out[False, iterations]
+        for a, b in zip(values, want, strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+        # the gradient through the raster is rough: a pose 2e-5 away puts pixels across its
+        # jumps (tests/test_train.py), here 1.4 % of the gradient's norm after 2 iterations
+        tol = 1e-4 if iterations == 1 else 0.03
+        err = np.linalg.norm(np.asarray(grad) - np.asarray(grad_want))
+        assert err <= tol * np.linalg.norm(np.asarray(grad_want)), (iterations, grad, grad_want)
+
+
 def test_render_at_ground_truth_overlays_the_real_crop(setup):
     """The geometry MARN learns from, on the synthetic set's own annotations: for instances at
     least 95 % visible, the render at the ground-truth pose through `real_crops`' K_crop covers
