@@ -9,9 +9,11 @@ image (the pipeline's shapes are static: every detection slot is refined, so the
 `max_detections`, not what PPN finds), batch 1 and larger, float32 and bfloat16 compute.
 Compile time is reported apart; steady state is the median of `--repeats` timed calls after
 `--warmup` calls (spread: 10th / 90th percentile). FLOPs per frame come from XLA's cost
-analysis of the compiled function; XLA counts a loop body once, so a full-model row's
-`gflops_per_frame` is PPN's plus `iterations` times the body's (`loop_body_counted_once`
-keeps XLA's raw figure). Weights are random (speed does not depend on them).
+analysis of the compiled function; the refinement is unrolled (`pipeline.unroll_iterations`),
+so XLA counts every iteration (were it a rolled loop, XLA would count its body once, and a
+full-model row's `gflops_per_frame` would be rescaled to PPN's plus `iterations` times the
+body's, `loop_body_counted_once` keeping XLA's raw figure). Weights are random (speed does
+not depend on them).
 Prints a table and writes JSON to bench/results/fps_<device>.json.
 
 Tracking (`jaxpose.track`, batch 1, first dtype, each detection count): "track T=n" is one
@@ -125,6 +127,7 @@ def run(args) -> list[dict]:
                     row = make_row(
                         case, iterations, detections if iterations else 0, batch, dtype, r
                     )
+                    row["unrolled"] = cfg.pipeline.unroll_iterations
                     rows.append(row)
                     add_loop_flops(rows)
                     print(format_row(row), flush=True)
@@ -247,12 +250,13 @@ def format_row(r: dict) -> str:
 
 
 def add_loop_flops(rows: list[dict]) -> None:
-    """XLA's cost analysis counts the body of the refinement `lax.scan` once: rescale full-model
-    rows to PPN + T x (one iteration), from the PPN row of the same batch and dtype."""
+    """XLA's cost analysis counts the body of a rolled refinement `lax.scan` once: rescale
+    such full-model rows (`unrolled` False; unrolled, the default, XLA counts every iteration)
+    to PPN + T x (one iteration), from the PPN row of the same batch and dtype."""
     ppn = {(r["batch"], r["dtype"]): r["flops"] for r in rows if r["case"] == "PPN"}
     for r in rows:
         base = ppn.get((r["batch"], r["dtype"]))
-        if not r["case"].startswith("full") or not r["flops"] or not base:
+        if not r["case"].startswith("full") or not r["flops"] or not base or r.get("unrolled"):
             continue
         r.setdefault("loop_body_counted_once", {"flops": r["flops"]})
         raw = r["loop_body_counted_once"]["flops"]

@@ -7,6 +7,7 @@
 #   bash bench/gpu_session.sh fps-short   # PPN and full T=2, D=1, B=1/16, fp32/bf16 only
 #   bash bench/gpu_session.sh fps-min     # PPN, full T=2/4, D=1, B=1/16, fp32, + stages
 #   bash bench/gpu_session.sh train   # a few minutes of configs/synthetic, eval, an overlay
+#   bash bench/gpu_session.sh joint   # a longer run of configs/cpu (CONFIG), then evaluate.py
 #   bash bench/gpu_session.sh torch   # the PyTorch baseline of the same nets, vs fps JSON
 #   bash bench/gpu_session.sh learn   # bench/marn_learnability.py variants side by side
 #   bash bench/gpu_session.sh ppn     # bench/ppn_learnability.py variants side by side
@@ -62,6 +63,26 @@ train)
     --out "$OUT/overlay.png" --strip "$OUT/strip.png" --json "$OUT/pred.json" 2>&1 \
     | grep -v "^Module\|^   " | tail -5
   ;;
+joint)
+  # a longer joint run of a CPU config (default configs/cpu) on the GPU: train for
+  # TRAIN_SECONDS (JOINT_OVERRIDES, e.g. train.steps=40000), then evaluate.py from PPN's poses
+  # and from perturbed ground truth on the held-out images (2 iterations); JSON and logs in $OUT
+  run=/tmp/jaxpose-joint
+  rm -rf "$run"
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  timeout $((${TRAIN_SECONDS:-300} + 150)) $py -m jaxpose.train --config ${CONFIG:-configs/cpu} \
+    --workdir "$run" train.time_limit_s=${TRAIN_SECONDS:-300} train.progress=false \
+    data.num_workers=4 ${JOINT_OVERRIDES:-} 2>&1 | grep -v "^Module\|^   " > "$OUT/joint_log.txt"
+  tail -25 "$OUT/joint_log.txt"
+  cp "$run/metrics.jsonl" "$OUT/joint_metrics.jsonl" 2>/dev/null
+  for init in ppn perturbed-gt; do
+    timeout 120 $py -m jaxpose.evaluate --checkpoint "$run" --iterations 2 --init $init \
+      --max-images 48 --out "$OUT/joint_eval_$init" --no-progress 2>&1 | grep -v "^Module\|^   " \
+      | tail -12
+  done
+  tar czf "$OUT/joint_eval.tgz" -C "$OUT" joint_eval_ppn joint_eval_perturbed-gt 2>/dev/null \
+    && rm -r "$OUT"/joint_eval_ppn "$OUT"/joint_eval_perturbed-gt
+  ;;
 learn|ppn)
   # MARN (learn) or PPN (ppn) learnability (tiny config, validation scenes) under the settings
   # that issue 13 asks to decide; small nets leave the GPU idle, so the variants share it
@@ -71,14 +92,17 @@ learn|ppn)
   bench=bench/marn_learnability.py
   [ "$mode" = ppn ] && bench=bench/ppn_learnability.py
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
-  $py -c "from jaxpose.config import load_config; from jaxpose.data.datasets import build_datasets; \
-build_datasets(load_config('configs/tiny'))" 2>&1 | tail -1
+  # LEARN_DATA: overrides that every variant shares (e.g. the dataset), LEARN_ARGS: bench options
+  data=${LEARN_DATA:-}
+  $py -c "import sys; from jaxpose.config import load_config; \
+from jaxpose.data.datasets import build_datasets; build_datasets(load_config('configs/tiny', sys.argv[1:]))" \
+    $data 2>&1 | tail -1
   common="--config configs/tiny --steps ${LEARN_STEPS:-2000} --minutes ${LEARN_MINUTES:-4} \
-    --score-every ${LEARN_SCORE_EVERY:-500} --score-images 48"
+    --score-every ${LEARN_SCORE_EVERY:-500} --score-images 48 ${LEARN_ARGS:-}"
   run() {  # name, overrides...
     local name=$1; shift
     timeout $((${LEARN_MINUTES:-4} * 60 + 150)) $py $bench $common \
-      --out "$OUT/$mode/$name.json" train.steps=${LEARN_STEPS:-2000} "$@" \
+      --out "$OUT/$mode/$name.json" train.steps=${LEARN_STEPS:-2000} $data "$@" \
       > "$OUT/$mode/$name.log" 2>&1
     grep -A2 "score @" "$OUT/$mode/$name.log" | grep -v "^--" | sed "s/^/$name /"
   }
