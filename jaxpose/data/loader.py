@@ -145,7 +145,10 @@ class Loader:
     def __del__(self):
         pool = getattr(self, "_pool", None)
         if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+            try:
+                pool.shutdown(wait=False, cancel_futures=True)
+            except AttributeError:  # at interpreter exit: concurrent.futures' queue module is gone
+                pass
 
     # ------------------------------------------------------------------ iteration
 
