@@ -1,7 +1,7 @@
 """XLA compile options that jaxpose's jitted entry points use (`jit`), CPU only.
 
-XLA CPU (jaxlib 0.10) hands convolutions to its YNNPACK library fusions by default; on the
-x86 CPUs measured (bench/NOTES.md, issue 18) those ran this project's convolutions 1.3-2.5x
+XLA CPU (jaxlib 0.10) hands convolutions to its YNNPACK library fusions by default; on the 2-core
+x86 CPU measured (bench/NOTES.md, issue 18) those ran this project's convolutions 1.3-2.5x
 slower than XLA's Eigen convolutions (MARN's pose-block conv, 3 x 3 stride 2, 272 -> 128 at
 256 x 256: 220 against 88 ms; the full model with 2 iterations 1,376 against 995 ms per frame).
 `CPU_OPTIONS` keeps YNNPACK for dot products, where it is fast, and leaves convolutions to
