@@ -27,6 +27,7 @@ import json
 import re
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import jax
@@ -126,8 +127,6 @@ def trace_times(logdir: Path) -> tuple[dict[str, float], dict[str, int]]:
 
 def profile(fn, args, repeats: int) -> tuple[dict[str, float], dict[str, int], str, float]:
     """Per-instruction time (us per call) and trips, the HLO text, the wall ms per call."""
-    import time
-
     compiled = compile_options.jit(fn).lower(*args).compile()
     jax.block_until_ready(compiled(*args))  # warm-up
     with tempfile.TemporaryDirectory() as tmp:

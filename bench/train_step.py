@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -90,8 +91,6 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.compiler_options == "off":
         compile_options.compiler_options.cache_clear()
-        import os
-
         os.environ[compile_options.ENV_SWITCH] = "0"
     options = compile_options.compiler_options()
     print(f"device: {device_name()}, jax {jax.__version__}, compiler options {options or '{}'}")
