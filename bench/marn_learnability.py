@@ -34,7 +34,7 @@ import optax
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import add_learnability_args, learnability_setup  # noqa: E402
-from jaxpose import compile_options, losses  # noqa: E402
+from jaxpose import compile_options, geometry, losses  # noqa: E402
 from jaxpose.checkpoints import init_key, make_optimizer  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.objective import (  # noqa: E402
@@ -48,7 +48,12 @@ from jaxpose.pipeline import PoseModel, refine  # noqa: E402
 
 
 def score_fn(model: PoseModel, iterations: int):
-    """jitted (marn_vars, objects, batch, key) -> per-stage ADD(-S) (T + 1, N) m, valid (N,)."""
+    """jitted (marn_vars, objects, batch, key) -> per-stage errors, valid (N,), diameter (N,).
+
+    The errors are a dict of (T + 1, N) arrays, stage 0 the perturbed input: "dist" ADD(-S) m,
+    and its parts: "lateral" m (the image-plane error, |t_xy / t_z - t_xy* / t_z*| t_z*),
+    "depth" m (|t_z - t_z*|) and "rot" deg.
+    """
 
     @compile_options.jit
     def run(marn_vars, objects, batch, key):
@@ -69,25 +74,41 @@ def score_fn(model: PoseModel, iterations: int):
             jnp.moveaxis(ref.R_iters, 1, 0), jnp.moveaxis(ref.t_iters, 1, 0), R_g, t_g, pts
         )
         dist = jnp.where(sym[None], d_adds, d_add)
+        t_it = jnp.moveaxis(ref.t_iters, 1, 0)  # (T + 1, N, 3)
+        z, z_g = jnp.maximum(t_it[..., 2:], 1e-6), t_g[None, :, 2:]
+        errors = {
+            "dist": dist,
+            "lateral": geometry.safe_norm(t_it[..., :2] / z - t_g[None, :, :2] / z_g) * z_g[..., 0],
+            "depth": jnp.abs(t_it[..., 2] - t_g[None, :, 2]),
+            "rot": geometry.rotation_error_deg(jnp.moveaxis(ref.R_iters, 1, 0), R_g[None]),
+        }
         valid = batch["obj_valid"].reshape(n) & ref.valid
-        return dist, valid, diameter.reshape(n)
+        return errors, valid, diameter.reshape(n)
 
     return run
 
 
 def score(run, marn_vars, objects, batches) -> dict:
-    dists, valids, diams = [], [], []
+    """Per stage (index 0 = the perturbed input): mean ADD(-S) (L_ref_m), its ratio to the
+    input's, ADD(-S) accuracy at 10 % of the diameter, and the mean lateral / depth error in %
+    of the diameter and the mean rotation error in degrees (what is and is not learned)."""
+    parts, valids, diams = [], [], []
     for k, batch in enumerate(batches):
-        d, v, diam = jax.device_get(run(marn_vars, objects, batch, jax.random.PRNGKey(10_000 + k)))
-        dists.append(d), valids.append(v), diams.append(diam)
-    d = np.concatenate(dists, axis=1)[:, np.concatenate(valids)]
-    diam = np.concatenate(diams)[np.concatenate(valids)]
+        e, v, diam = jax.device_get(run(marn_vars, objects, batch, jax.random.PRNGKey(10_000 + k)))
+        parts.append(e), valids.append(v), diams.append(diam)
+    keep = np.concatenate(valids)
+    e = {name: np.concatenate([p[name] for p in parts], axis=1)[:, keep] for name in parts[0]}
+    diam = np.concatenate(diams)[keep]
+    d = e["dist"]
     mean = d.mean(axis=1)
     return {
         "instances": int(d.shape[1]),
         "L_ref_m": mean.tolist(),  # per stage, index 0 = the perturbed input
         "ratio": (mean[1:] / max(mean[0], 1e-12)).tolist(),
         "add_s_acc": (100.0 * (d < 0.1 * diam[None]).mean(axis=1)).tolist(),
+        "lateral_pct": (100.0 * (e["lateral"] / diam[None]).mean(axis=1)).tolist(),
+        "depth_pct": (100.0 * (e["depth"] / diam[None]).mean(axis=1)).tolist(),
+        "rot_deg": e["rot"].mean(axis=1).tolist(),
     }
 
 
@@ -136,8 +157,12 @@ def main(argv=None) -> None:
         scores.append(s)
         ratios = " ".join(f"{r:.3f}" for r in s["ratio"])
         accs = " ".join(f"{a:5.1f}" for a in s["add_s_acc"])
+        parts = "  ".join(
+            f"{name} " + "/".join(f"{x:.1f}" for x in s[key])
+            for name, key in (("lat%", "lateral_pct"), ("depth%", "depth_pct"), ("rot", "rot_deg"))
+        )
         print(f"  score @ {i:>5} ({s['instances']} inst, {args.score}): ratio {ratios}   "
-              f"ADD(-S) input..iter {accs}", flush=True)  # fmt: skip
+              f"ADD(-S) input..iter {accs}   {parts}", flush=True)  # fmt: skip
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"meta": meta, "rows": rows, "scores": scores}, indent=1))
 

@@ -311,8 +311,17 @@ def sharded_losses(root):
 def test_sharded_step_matches_one_device(tiny_dataset_root):
     res = run_on_two_devices("test_train", "sharded_losses", str(tiny_dataset_root))
     assert set(res) == {"1", "2"}
+    # The losses agree to float32 rounding. The gradient norm differs by 5e-4 of itself on
+    # this 2-core AMD EPYC (2026-12-19, configs/tiny at either MARN embedding width; it
+    # passed at 2e-4 on an earlier CI machine): per parameter group, all of it is in PPN's first
+    # backbone layers (conv2 3.6e-3, bn0 3.1e-3, conv5 2.6e-3 of their norms; MARN's groups
+    # < 1e-5, also with the render's gradient stopped). Those are gradients through batch norm,
+    # the small residual of dy after its mean and x_hat projections are removed, so a
+    # different order of the batch sums across devices changes them beyond float32 rounding.
+    # A lost or doubled reduction would move the norm by tens of per cent.
     for k in res["1"]:
-        np.testing.assert_allclose(res["2"][k], res["1"][k], rtol=2e-4, err_msg=k)
+        rtol = 2e-3 if k == "grad_norm" else 2e-4
+        np.testing.assert_allclose(res["2"][k], res["1"][k], rtol=rtol, err_msg=k)
 
 
 def _train_cmd(root, workdir, steps, resume=False):
