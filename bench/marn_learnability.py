@@ -67,20 +67,17 @@ def score_fn(model: PoseModel, iterations: int):
         pts = objects.meshes.points[obj_idx].reshape(n, -1, 3)
         sym = objects.symmetric[obj_idx].reshape(n)
         R_g, t_g = R.reshape(n, 3, 3), t.reshape(n, 3)
-        d_add = losses.add_distance(
-            jnp.moveaxis(ref.R_iters, 1, 0), jnp.moveaxis(ref.t_iters, 1, 0), R_g, t_g, pts
-        )
-        d_adds = losses.adds_distance(
-            jnp.moveaxis(ref.R_iters, 1, 0), jnp.moveaxis(ref.t_iters, 1, 0), R_g, t_g, pts
-        )
-        dist = jnp.where(sym[None], d_adds, d_add)
+        R_it = jnp.moveaxis(ref.R_iters, 1, 0)  # (T + 1, N, 3, 3)
         t_it = jnp.moveaxis(ref.t_iters, 1, 0)  # (T + 1, N, 3)
+        d_add = losses.add_distance(R_it, t_it, R_g, t_g, pts)
+        d_adds = losses.adds_distance(R_it, t_it, R_g, t_g, pts)
+        dist = jnp.where(sym[None], d_adds, d_add)
         z, z_g = jnp.maximum(t_it[..., 2:], 1e-6), t_g[None, :, 2:]
         errors = {
             "dist": dist,
             "lateral": geometry.safe_norm(t_it[..., :2] / z - t_g[None, :, :2] / z_g) * z_g[..., 0],
             "depth": jnp.abs(t_it[..., 2] - t_g[None, :, 2]),
-            "rot": geometry.rotation_error_deg(jnp.moveaxis(ref.R_iters, 1, 0), R_g[None]),
+            "rot": geometry.rotation_error_deg(R_it, R_g[None]),
         }
         valid = batch["obj_valid"].reshape(n) & ref.valid
         return errors, valid, diameter.reshape(n)
