@@ -3,10 +3,11 @@
     python -m jaxpose.train --config configs/tiny --workdir runs/tiny
 
 Generates `data/synthetic_tiny_240` (10 training scenes x 24 images, 2 held-out scenes,
-240 x 320) and trains tiny PPN + MARN (1/16 of the channels, MARN's pose block at 1/4 and an
-8-channel embedding, 64 x 64 zoom-in crops, 1,000 model points) for 150 steps, then evaluates
-on the held-out scenes: a few minutes on 2 CPU cores. It proves the loop, not the method: such
-a short run neither detects nor refines yet (bench/NOTES.md, "Does MARN learn to refine?").
+240 x 320) and trains tiny PPN + MARN (PPN and MARN's FlowNetS at 1/16 of the channels, MARN's
+ResNet18 embedding and pose block at 1/4, an 8-channel embedding, 64 x 64 zoom-in crops, 1,000
+model points) for 150 steps, then evaluates on the held-out scenes: a few minutes on 2 CPU
+cores. It proves the loop, not the method: such a short run neither detects nor refines yet
+(bench/NOTES.md, "Does MARN learn to refine?").
 
 Beyond the paper, for nets from random weights: zoom-in crops (objects fill the crop whatever
 their size), L_update (MARN's outputs supervised by the ideal update) and L_flow (FlowNetS
@@ -19,6 +20,11 @@ centre shift and depth: bench/NOTES.md, 2026-12-17). MARN's pose block at 1/4 wi
 product and the pose block's first conv are most of a step at d_em = 32; at 8 a step costs
 about 0.4x and learns about as fast per step): with both, MARN's held-out L_ref ratio leaves
 1.0 within 1,000 steps of bench/marn_learnability.py (bench/NOTES.md, 2026-12-17, second).
+The embedding at 1/4 width (`model.marn_width`; FlowNetS kept at 1/16 by
+`model.marn_flow_width`): at 1/16 its first convs have 4 channels; at 1/4 a step costs about
+the same (the embedding of 64 x 64 crops is a small part of it) and, on the validation scenes,
+MARN's held-out L_ref ratio after 2,500 steps is 0.88 instead of 0.93-0.94 (bench/NOTES.md,
+2026-12-19).
 """
 
 from jaxpose.config import Config, override
@@ -29,7 +35,8 @@ def get_config() -> Config:
         Config(name="tiny"),
         **{
             "model.ppn_width": 1 / 16,
-            "model.marn_width": 1 / 16,
+            "model.marn_width": 1 / 4,
+            "model.marn_flow_width": 1 / 16,
             "model.marn_pose_width": 1 / 4,
             "model.d_em": 8,
             "data.root": "data/synthetic_tiny_240",

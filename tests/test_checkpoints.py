@@ -64,8 +64,8 @@ def test_cli_checkpoint_folder_that_does_not_exist(tmp_path, capsys, cli):
         ("marn_width", 0.5, r"variables/marn/params/embedding/\S+/kernel: " + SHAPES),
         ("ppn_width", 0.125, r"variables/ppn/params/backbone/conv0/kernel: " + SHAPES),
         ("variant", 1, r"variables/marn/params/flownet/\S+: checkpoint \(.*\), not in the config"),
-        ("d_em", 16, r"variables/marn/params/embedding/embed/kernel: checkpoint \(3, 3, 2, 8\) "
-                     r"float32, config \(3, 3, 2, 16\) float32"),
+        ("d_em", 16, r"variables/marn/params/embedding/embed/kernel: checkpoint \(3, 3, 8, 8\) "
+                     r"float32, config \(3, 3, 8, 16\) float32"),
     ],
 )  # fmt: skip
 def test_checkpoint_of_another_config_lists_the_paths(run_copy, field, value, path):

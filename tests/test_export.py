@@ -47,13 +47,17 @@ def _run(script: str, *args) -> str:
 
 def _assert_same(got, want):
     """Equal to float32 rounding: the symbolic-batch module compiles to other fusions (one ulp
-    seen on a box corner at 353 px)."""
+    seen on a box corner at 353 px). The rotation (quat, R) is 1e-5: it normalises a raw
+    quaternion, which grows those differences (2.0e-6 on quat, 3.8e-6 on R seen, 2026-12-19,
+    once MARN's wider embedding changed which random weights `random_like` draws for PPN: it
+    draws in tree order, marn before ppn)."""
     assert sorted(got) == sorted(want)
     for k in want:
         a, b = np.asarray(got[k]), np.asarray(want[k])
         assert a.shape == b.shape and a.dtype == b.dtype, k
         if np.issubdtype(b.dtype, np.floating):
-            np.testing.assert_allclose(a, b, atol=1e-6, rtol=1e-6, err_msg=k)
+            tol = 1e-5 if k in ("quat", "R") else 1e-6
+            np.testing.assert_allclose(a, b, atol=tol, rtol=tol, err_msg=k)
         else:
             np.testing.assert_array_equal(a, b, err_msg=k)
 

@@ -27,14 +27,18 @@ def setup(tiny_dataset_root):
     ds = BopDataset(tiny_dataset_root, split="train")
     objects = ObjectSet.from_dataset(ds, num_points=cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
-    variables = model.init(jax.random.key(0, impl="rbg"))
-    # MARN's heads start at the exact identity update; randomise them so refinement moves
+    variables = _randomised_marn(model.init(jax.random.key(0, impl="rbg")))
+    images = np.stack([ds[i].rgb for i in range(2)])
+    return cfg, ds, objects, model, variables, images
+
+
+def _randomised_marn(variables):
+    """MARN's heads start at the exact identity update; randomise them so refinement moves."""
     variables["marn"]["params"]["pose_block"] = jax.tree.map(
         lambda x: x + 0.05 * jax.random.normal(jax.random.PRNGKey(1), x.shape, x.dtype),
         variables["marn"]["params"]["pose_block"],
     )
-    images = np.stack([ds[i].rgb for i in range(2)])
-    return cfg, ds, objects, model, variables, images
+    return variables
 
 
 def _tree_close(a, b, atol):
@@ -138,11 +142,14 @@ def _refine_loss(model, objects, images, K, obj_idx, R_gt, t_gt, marn_vars, R0, 
 
 
 def test_refinement_gradient_matches_finite_differences(setup):
-    """d L_ref / d (initial translation) through render, crop and MARN vs central differences.
+    """d L_ref / d (initial translation) through render, crop and MARN vs central differences,
+    for configs/tiny's MARN and for one with the embedding at 1/16 width.
 
-    The render's share of the gradient is checked to be large enough (7-10 % of each component
-    here, measured against `pipeline.stop_gradient_render`) that a missing render gradient fails
-    the test.
+    At 1/16 the render's share of the gradient is checked to be large enough (7-10 % of each
+    component here, measured against `pipeline.stop_gradient_render`) that a missing render
+    gradient fails the test. At configs/tiny's 1/4 width the random embedding of the real crop
+    dominates (the render's share is 1-7.5 %), too little to tell a missing render gradient
+    from rounding, so only the total is checked there.
     """
     cfg, ds, objects, model, variables, images = setup
     sample = ds[0]
@@ -154,28 +161,38 @@ def test_refinement_gradient_matches_finite_differences(setup):
     R0 = R_gt[None] @ geometry.axis_angle_to_rotmat(jnp.array([0.1, -0.05, 0.08]))
     t0 = (t_gt + jnp.array([[0.01, -0.008, 0.03]]))[None]
 
-    def loss_of(m):
-        args = (m, objects, images_f, K, obj_idx, R_gt, t_gt, variables["marn"], R0)
+    narrow_cfg = override(cfg, **{"model.marn_width": 1 / 16})
+    narrow = PoseModel(cfg=narrow_cfg, num_classes=model.num_classes)
+    narrow_marn = _randomised_marn(narrow.init(jax.random.key(0, impl="rbg")))["marn"]
+
+    def loss_of(m, marn_vars):
+        args = (m, objects, images_f, K, obj_idx, R_gt, t_gt, marn_vars, R0)
         return jax.jit(functools.partial(_refine_loss, *args))
 
-    loss = loss_of(model)
-    g = np.asarray(jax.grad(loss)(t0)).ravel()
     no_render = PoseModel(
-        cfg=override(cfg, **{"pipeline.stop_gradient_render": True}), num_classes=model.num_classes
+        cfg=override(narrow_cfg, **{"pipeline.stop_gradient_render": True}),
+        num_classes=model.num_classes,
     )
-    g_stop = np.asarray(jax.grad(loss_of(no_render))(t0)).ravel()
-    # the render's share per axis (here 10 %, 7 %, 8 % of each component): a missing render
-    # gradient gives g == g_stop
+    g = np.asarray(jax.grad(loss_of(narrow, narrow_marn))(t0)).ravel()
+    g_stop = np.asarray(jax.grad(loss_of(no_render, narrow_marn))(t0)).ravel()
+    # the render's share per axis (here 10 %, 7 %, 8 %): a missing render gradient gives
+    # g == g_stop
     assert np.all(np.isfinite(g)) and np.all(np.abs(g - g_stop) > 0.05 * np.abs(g))
-    # Steps of 1e-5 m move the object ~0.001 px here; larger ones can cross the jumps of the
-    # raster inside the silhouette (creases of flat-shaded meshes), which antialiasing does not
-    # smooth: with configs/tiny's pose block at 1/4 width, h = 1e-4 gave 2.61, 2.19, 0.82
-    # against the analytic 2.38, 2.40, 0.74 (1e-5: 2.36, 2.37, 0.75; 3e-5: 2.37, 2.33, 0.75)
-    for h in (1e-5, 3e-5):
-        for axis in range(3):
-            e = jnp.zeros_like(t0).at[..., axis].set(h)
-            fd = (loss(t0 + e) - loss(t0 - e)) / (2 * h)
-            np.testing.assert_allclose(g[axis], float(fd), rtol=0.05, atol=2e-3)
+    # The loss is rough at the scale of a few 1e-5 m: the crops' bilinear samples cross pixel
+    # borders and the raster's jumps inside the silhouette (creases of flat-shaded meshes) are
+    # not smoothed, so the analytic gradient itself varies by about 5 % (standard deviation)
+    # between starts 2e-5 m apart. Central differences with h <= 1e-5 (0.001 px) see the local
+    # gradient; larger steps average it (configs/tiny at 1/4, axis 1: analytic -0.552; h = 3e-6,
+    # 1e-5, 3e-5, 1e-4: -0.547, -0.537, -0.513, -0.505; the mean analytic gradient of six
+    # starts 2e-5 m away: -0.525).
+    for m, marn_vars in ((narrow, narrow_marn), (model, variables["marn"])):
+        loss = loss_of(m, marn_vars)
+        g = np.asarray(jax.grad(loss)(t0)).ravel()
+        for h in (3e-6, 1e-5):
+            for axis in range(3):
+                e = jnp.zeros_like(t0).at[..., axis].set(h)
+                fd = (loss(t0 + e) - loss(t0 - e)) / (2 * h)
+                np.testing.assert_allclose(g[axis], float(fd), rtol=0.05, atol=2e-3)
 
 
 def test_unrolled_refinement_equals_the_scan_loop_in_values_and_gradients(setup):
