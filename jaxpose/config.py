@@ -72,6 +72,9 @@ class PipelineConfig:
     # projected box's larger side resized to crop_size (DeepIM), K_crop carrying the scale
     crop_mode: str = "fixed"
     zoom: float = 1.5
+    # the paper masks the real crop to the current pose's projected box padded by epsilon_px;
+    # False keeps the whole window (where a far-off start leaves the true object outside the box)
+    box_mask: bool = True
     epsilon_px: float = 10.0  # projected-box padding of the real-image mask
     mask_softness_px: float = 1.0  # logistic edge of that mask (0 = hard), gives pose gradients
     conf_threshold: float = 0.3

@@ -227,6 +227,7 @@ def real_crop(
     epsilon_px: float = 10.0,
     softness_px: float = 0.0,
     zoom: float = 0.0,
+    masked: bool = True,
 ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The real-image MARN input: box-masked image, window on the projected object centre.
 
@@ -244,6 +245,8 @@ def real_crop(
       softness_px: mask edge softness (module docstring); 0 is the paper's hard mask.
       zoom: 0 for the paper's native-resolution window; > 0 for a zoom-in window of ``zoom`` x
         the projected box's larger side (module docstring).
+      masked: static; True masks the crop to the padded box (paper), False keeps the whole
+        window (the validity test still uses the padded box).
 
     Returns:
       crop (B, crop_h, crop_w, 3) float32, zeros outside the image and outside the mask;
@@ -270,8 +273,9 @@ def real_crop(
     win = object_window(K, R, t, bbox_min, bbox_max, (crop_h, crop_w), (height, width), zoom)
     crop = bilinear_sample(image, win.coords, padding="zeros")
     box = padded_box(win.uv_corners, epsilon_px)
-    mask = _mask_at(box, win.coords[..., 0], win.coords[..., 1], softness_px)
-    crop = crop * mask[..., None].astype(crop.dtype)
+    if masked:
+        mask = _mask_at(box, win.coords[..., 0], win.coords[..., 1], softness_px)
+        crop = crop * mask[..., None].astype(crop.dtype)
 
     overlaps = (
         (box[:, 2] >= 0) & (box[:, 0] <= width - 1) & (box[:, 3] >= 0) & (box[:, 1] <= height - 1)

@@ -223,7 +223,8 @@ def real_crops(
     bbox_max: jax.Array,
     cfg: Config,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The box-masked real crops of D poses per image, flattened to N = B * D.
+    """The real crops of D poses per image (box-masked unless `pipeline.box_mask` is False),
+    flattened to N = B * D.
 
     images (B, H, W, 3), K (B, 3, 3), R (B, D, 3, 3), t (B, D, 3), bbox_min / bbox_max
     (B, D, 3) -> crops (N, S, S, 3), K_crop (N, 3, 3), in_view (N,). The D crops of an image
@@ -247,6 +248,7 @@ def real_crops(
             p.epsilon_px,
             p.mask_softness_px,
             zoom,
+            p.box_mask,
         )
 
     crop, K_crop, ok = jax.vmap(per_slot, in_axes=1, out_axes=1)(R, t, bbox_min, bbox_max)

@@ -151,6 +151,15 @@ def test_real_crop_masks_outside_the_padded_box():
         (np.abs(ys - 60.0) <= half + 1e-3)[:, None] & (np.abs(xs - 80.0) <= half + 1e-3)[None, :]
     )
     np.testing.assert_array_equal(out[outside], 0.0)
+    # masked=False: the whole window, the same sample positions and K_crop (the window lies
+    # inside the image here, so all ones)
+    unmasked, K_unmasked, valid_unmasked = real_crop(
+        img, K, R, t, np.full((1, 3), -0.02, np.float32), np.full((1, 3), 0.02, np.float32),
+        (64, 64), 5.0, masked=False,
+    )  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(unmasked), 1.0)
+    np.testing.assert_array_equal(np.asarray(K_unmasked), np.asarray(K_crop))
+    assert bool(valid_unmasked[0])
 
     # soft mask: gradient with respect to the pose also through the box edges
     def loss(t_):
