@@ -4,8 +4,8 @@
 
 Generates `data/synthetic_tiny_240` (10 training scenes x 24 images, 2 held-out scenes,
 240 x 320) and trains tiny PPN + MARN (PPN and MARN's FlowNetS at 1/16 of the channels, MARN's
-ResNet18 embedding and pose block at 1/4, an 8-channel embedding, 64 x 64 zoom-in crops, 1,000
-model points) for 150 steps, then evaluates on the held-out scenes: a few minutes on 2 CPU
+ResNet18 embedding and pose block at 1/4, an 8-channel embedding, 64 x 64 zoom-in crops of
+twice the projected box, not box-masked, 1,000 model points) for 150 steps, then evaluates on the held-out scenes: a few minutes on 2 CPU
 cores. It proves the loop, not the method: such a short run neither detects nor refines yet
 (bench/NOTES.md, "Does MARN learn to refine?").
 
@@ -24,7 +24,11 @@ The embedding at 1/4 width (`model.marn_width`; FlowNetS kept at 1/16 by
 `model.marn_flow_width`): at 1/16 its first convs have 4 channels; at 1/4 a step costs about
 the same (the embedding of 64 x 64 crops is a small part of it) and, on the validation scenes,
 MARN's held-out L_ref ratio after 2,500 steps is 0.88 instead of 0.93-0.94 (bench/NOTES.md,
-2026-12-19).
+2026-12-19). The zoom-in window at 2x the projected box (`pipeline.zoom`, 1.5 before) and the
+real crop not masked to the box (`pipeline.box_mask=False`; the paper masks it to the box
+padded by 10 px): with the mask, 15 % of the training perturbations put the true object's
+centre outside what the crop shows, with neither none; on the validation scenes MARN's ratio
+after 2,500 steps is 0.83 / 0.84 instead of 0.88 (bench/NOTES.md, 2026-12-19, second).
 """
 
 from jaxpose.config import Config, override
@@ -51,6 +55,8 @@ def get_config() -> Config:
             "data.max_eval_images": 8,
             "pipeline.crop_size": 64,
             "pipeline.crop_mode": "zoom",
+            "pipeline.zoom": 2.0,
+            "pipeline.box_mask": False,
             "pipeline.dc_scale_px": 8.0,
             "pipeline.max_detections": 2,
             "loss.num_points": 1000,
