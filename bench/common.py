@@ -30,11 +30,19 @@ def device_name(cpu_count: Literal["devices", "cores"] = "devices") -> str:
 
 def compile_with_flops(fn: Callable, args: Sequence[Any]) -> tuple[Callable, float, float | None]:
     """jit(fn) compiled for `args`: (compiled, compile seconds, XLA's FLOPs or None where the
-    backend gives no cost analysis; a multiply-add counts 2, a loop body once)."""
+    backend gives no cost analysis; a multiply-add counts 2, a loop body once).
+
+    Only the CPU backend's figure is kept: on GPU, XLA's cost analysis leaves out the library
+    calls (cuDNN convolutions, cuBLAS matmuls) that hold nearly all the work (an H200 gave
+    0.1 GFLOP for a PPN frame that the CPU counts at 31.5, 2026-12-19). The count is a property
+    of the model, so the CPU rows' figures hold for every device.
+    """
     t0 = time.perf_counter()
     compiled = compile_options.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
     flops = None
+    if jax.default_backend() != "cpu":
+        return compiled, compile_s, flops
     try:
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list | tuple) else cost
