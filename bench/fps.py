@@ -8,13 +8,13 @@ iterations (render + crops + MARN per detection), with 1 and with several detect
 image (the pipeline's shapes are static: every detection slot is refined, so the cost follows
 `max_detections`, not what PPN finds), batch 1 and larger, float32 and bfloat16 compute.
 Compile time is reported apart; steady state is the median of `--repeats` timed calls after
-`--warmup` calls (spread: 10th / 90th percentile). FLOPs per frame come from XLA's cost
-analysis of the compiled function, on CPU only (on GPU it leaves out cuDNN and cuBLAS calls,
-`bench.common.compile_with_flops`; the table then shows "-"); the refinement is unrolled (`pipeline.unroll_iterations`),
-so XLA counts every iteration (were it a rolled loop, XLA would count its body once, and a
-full-model row's `gflops_per_frame` would be rescaled to PPN's plus `iterations` times the
-body's, `loop_body_counted_once` keeping XLA's raw figure). Weights are random (speed does
-not depend on them).
+`--warmup` calls (spread: 10th / 90th percentile). FLOPs per frame come from XLA's cost analysis
+of the compiled function, on CPU only (on GPU it leaves out cuDNN and cuBLAS calls,
+`bench.common.compile_with_flops`; the table then shows "-"); the refinement is unrolled
+(`pipeline.unroll_iterations`), so XLA counts every iteration (were it a rolled loop, XLA would
+count its body once, and a full-model row's `gflops_per_frame` would be rescaled to PPN's plus
+`iterations` times the body's, `loop_body_counted_once` keeping XLA's raw figure). Weights are
+random (speed does not depend on them).
 Prints a table and writes JSON to bench/results/fps_<device>.json.
 
 Tracking (`jaxpose.track`, batch 1, first dtype, each detection count): "track T=n" is one

@@ -3,14 +3,14 @@
     python -m jaxpose.train --config configs/cpu --workdir runs/cpu
 
 `configs/tiny`'s nets (1/16-width PPN and FlowNetS, MARN's embedding and pose block at 1/4, an
-8-channel embedding, 64 x 64 zoom-in crops, not box-masked) on the built-in synthetic set at 240 x 320 with 80
-training scenes x 24 images instead of 10 (`data/synthetic_tiny_80`, generated on first use in
-about 2 minutes; the 2 held-out scenes are drawn as for `configs/tiny`), for 5,000 steps of batch 2
-(about 5 passes over the 1,968 training images), a cosine schedule over those steps from Adam
-1e-3 for PPN and 3e-4 for MARN (`train.ppn_learning_rate`: PPN learns at 1e-3, MARN does not),
-and a stop after 55 minutes of training (`train.time_limit_s`) whatever the step; then the
-final checkpoint and the ADD(-S) / 2D-Proj table on all 48 held-out images. What one run
-gave, with its curves: docs/examples/README.md and bench/NOTES.md ("configs/cpu").
+8-channel embedding, 64 x 64 zoom-in crops, not box-masked) on the built-in synthetic set at 240
+x 320 with 80 training scenes x 24 images instead of 10 (`data/synthetic_tiny_80`, generated on
+first use in about 2 minutes; the 2 held-out scenes are drawn as for `configs/tiny`), for 5,000
+steps of batch 2 (about 5 passes over the 1,968 training images), a cosine schedule over those
+steps from Adam 1e-3 for PPN and 3e-4 for MARN (`train.ppn_learning_rate`: PPN learns at 1e-3,
+MARN does not), and a stop after 55 minutes of training (`train.time_limit_s`) whatever the
+step; then the final checkpoint and the ADD(-S) / 2D-Proj table on all 48 held-out images. What
+one run gave, with its curves: docs/examples/README.md and bench/NOTES.md ("configs/cpu").
 """
 
 from jaxpose.config import Config, load_config, override

@@ -2,12 +2,12 @@
 
     python -m jaxpose.train --config configs/tiny --workdir runs/tiny
 
-Generates `data/synthetic_tiny_240` (10 training scenes x 24 images, 2 held-out scenes,
-240 x 320) and trains tiny PPN + MARN (PPN and MARN's FlowNetS at 1/16 of the channels, MARN's
-ResNet18 embedding and pose block at 1/4, an 8-channel embedding, 64 x 64 zoom-in crops of
-twice the projected box, not box-masked, 1,000 model points) for 150 steps, then evaluates on the held-out scenes: a few minutes on 2 CPU
-cores. It proves the loop, not the method: such a short run neither detects nor refines yet
-(bench/NOTES.md, "Does MARN learn to refine?").
+Generates `data/synthetic_tiny_240` (10 training scenes x 24 images, 2 held-out scenes, 240 x
+320) and trains tiny PPN + MARN (PPN and MARN's FlowNetS at 1/16 of the channels, MARN's
+ResNet18 embedding and pose block at 1/4, an 8-channel embedding, 64 x 64 zoom-in crops of twice
+the projected box, not box-masked, 1,000 model points) for 150 steps, then evaluates on the
+held-out scenes: a few minutes on 2 CPU cores. It proves the loop, not the method: such a short
+run neither detects nor refines yet (bench/NOTES.md, "Does MARN learn to refine?").
 
 Beyond the paper, for nets from random weights: zoom-in crops (objects fill the crop whatever
 their size), L_update (MARN's outputs supervised by the ideal update) and L_flow (FlowNetS
