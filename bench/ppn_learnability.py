@@ -24,6 +24,10 @@ in inference mode, with numbers that take detection apart:
     python bench/ppn_learnability.py --config configs/tiny --minutes 30 --score test
         [--out bench/results/ppn_learnability_cpu.json] [section.field=value ...]
 
+`--precise-bn N` scores a second time with the batch-norm statistics recomputed for the
+current weights over N fixed training batches (`jaxpose.batch_stats`; JSON key "precise_bn"):
+the running averages lag weights that move fast.
+
 Prints a row per training window and one per score, and writes JSON (rewritten after each
 score, so a run that is cut off keeps what it measured).
 """
@@ -45,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import add_learnability_args, learnability_setup  # noqa: E402
 from jaxpose import compile_options, decode, geometry, losses  # noqa: E402
+from jaxpose.batch_stats import precise_batch_stats  # noqa: E402
 from jaxpose.checkpoints import init_key, make_optimizer  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.objective import (  # noqa: E402
@@ -146,6 +151,9 @@ def score(run, variables, objects, batches) -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_learnability_args(parser, score_every=250)
+    parser.add_argument("--precise-bn", type=int, default=0, metavar="N",
+                        help="also score with batch-norm statistics recomputed for the current "
+                        "weights over N training batches (jaxpose.batch_stats)")  # fmt: skip
     args = parser.parse_args(argv)
     out = Path(args.out or f"bench/results/ppn_learnability_{jax.default_backend()}.json")
 
@@ -181,14 +189,32 @@ def main(argv=None) -> None:
     head = (f"{'top-1 %':>8} {'recall %':>8} {'conf obj':>8} {'conf bg':>8} {'cell px':>8} "
             f"{'depth %':>8} {'rot deg':>8} {'cell ADD':>8} {'det ADD':>8}")  # fmt: skip
 
+    stats_batches = []
+    if args.precise_bn:
+        stats_it = iter(loader)
+        stats_batches = [device_batch(next(stats_it)) for _ in range(args.precise_bn)]
+
+    @compile_options.jit
+    def ppn_batch_stats(ppn_vars, batch):
+        image_416, _ = prepare_ppn_input(batch["image"], batch["K"])
+        _, new = model.ppn.apply(ppn_vars, image_416, train=True, mutable=["batch_stats"])
+        return new["batch_stats"]
+
+    def line(s: dict) -> str:
+        return (f"{s['top1']:>8.1f} {s['recall']:>8.1f} {s['conf_obj']:>8.3f} "
+                f"{s['conf_bg']:>8.3f} {s['centre_px']:>8.1f} {s['depth_pct']:>8.1f} "
+                f"{s['rot_deg']:>8.1f} {s['cell_add_s']:>8.1f} {s['det_add_s']:>8.1f}")  # fmt: skip
+
     def do_score(i: int, elapsed: float) -> None:
         s = score(run, {**variables, "ppn": ppn}, objects, score_batches)
         s |= {"steps": i, "s": elapsed}
+        text = f"  score @ {i:>5} ({s['instances']} inst, {args.score}):\n  {head}\n  {line(s)}"
+        if stats_batches:
+            precise = precise_batch_stats(ppn_batch_stats, ppn, stats_batches)
+            s["precise_bn"] = score(run, {**variables, "ppn": precise}, objects, score_batches)
+            text += f"   (running statistics)\n  {line(s['precise_bn'])}   (precise BN)"
         scores.append(s)
-        print(f"  score @ {i:>5} ({s['instances']} inst, {args.score}):\n  {head}\n  "
-              f"{s['top1']:>8.1f} {s['recall']:>8.1f} {s['conf_obj']:>8.3f} {s['conf_bg']:>8.3f} "
-              f"{s['centre_px']:>8.1f} {s['depth_pct']:>8.1f} {s['rot_deg']:>8.1f} "
-              f"{s['cell_add_s']:>8.1f} {s['det_add_s']:>8.1f}", flush=True)  # fmt: skip
+        print(text, flush=True)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"meta": meta, "rows": rows, "scores": scores}, indent=1))
 
