@@ -8,7 +8,8 @@ one fixed batch PPN's training-mode pose error reaches 2 mm in 300 steps while i
 inference-mode rotation error is still 120 degrees (bench/NOTES.md, 2026-12-19, second). The
 remedy (Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021) is to recompute the statistics
 of the final weights: the mean, over a number of training batches, of each layer's batch
-statistics in training mode.
+statistics in training mode. (On held-out images, after 1,500 steps on 1,800 images, it changed
+nothing measurable: there PPN's poses are limited by generalisation, not by the averages.)
 
 Each layer's update is linear in its stored value, new = m old + (1 - m) b, with its own m, so
 two training-mode calls with the stored values at 0 and at 1 give each layer's b without
