@@ -27,8 +27,9 @@ MARN's held-out L_ref ratio after 2,500 steps is 0.88 instead of 0.93-0.94 (benc
 2026-12-19). The zoom-in window at 2x the projected box (`pipeline.zoom`, 1.5 before) and the
 real crop not masked to the box (`pipeline.box_mask=False`; the paper masks it to the box
 padded by 10 px): with the mask, 15 % of the training perturbations put the true object's
-centre outside what the crop shows, with neither none; on the validation scenes MARN's ratio
-after 2,500 steps is 0.83 / 0.84 instead of 0.88 (bench/NOTES.md, 2026-12-19, second).
+centre outside what the crop shows, without it at zoom 2 none do; on the validation scenes
+MARN's ratio after 2,500 steps is 0.83 / 0.84 instead of 0.88 (bench/NOTES.md, 2026-12-19,
+second).
 """
 
 from jaxpose.config import Config, override
