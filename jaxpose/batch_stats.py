@@ -35,9 +35,12 @@ def batch_statistics(
     The stored statistics are set to 0 and to 1 in two calls: new_0 = (1 - m) b and
     new_1 = m + (1 - m) b, so 1 - m = 1 - (new_1 - new_0) and b = new_0 / (1 - m).
     """
-    stats = variables["batch_stats"]
-    at = lambda c: {**variables, "batch_stats": jax.tree.map(lambda x: jnp.full_like(x, c), stats)}  # noqa: E731
-    new_0, new_1 = apply_train(at(0.0)), apply_train(at(1.0))
+
+    def stored_at(c: float) -> dict[str, Any]:
+        filled = jax.tree.map(lambda x: jnp.full_like(x, c), variables["batch_stats"])
+        return {**variables, "batch_stats": filled}
+
+    new_0, new_1 = apply_train(stored_at(0.0)), apply_train(stored_at(1.0))
     return jax.tree.map(lambda a, b: a / jnp.maximum(1.0 - (b - a), 1e-12), new_0, new_1)
 
 

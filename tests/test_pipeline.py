@@ -175,11 +175,13 @@ def test_refinement_gradient_matches_finite_differences(setup):
         cfg=override(narrow_cfg, **{"pipeline.stop_gradient_render": True}),
         num_classes=model.num_classes,
     )
-    g = np.asarray(jax.grad(loss_of(narrow, narrow_marn))(t0)).ravel()
+    narrow_loss = loss_of(narrow, narrow_marn)
+    g_narrow = np.asarray(jax.grad(narrow_loss)(t0)).ravel()
     g_stop = np.asarray(jax.grad(loss_of(no_render, narrow_marn))(t0)).ravel()
     # the render's share per axis (here 10 %, 7 %, 8 %): a missing render gradient gives
     # g == g_stop
-    assert np.all(np.isfinite(g)) and np.all(np.abs(g - g_stop) > 0.05 * np.abs(g))
+    assert np.all(np.isfinite(g_narrow))
+    assert np.all(np.abs(g_narrow - g_stop) > 0.05 * np.abs(g_narrow))
     # The loss is rough at the scale of a few 1e-5 m: the crops' bilinear samples cross pixel
     # borders and the raster's jumps inside the silhouette (creases of flat-shaded meshes) are
     # not smoothed, so the analytic gradient itself varies between starts 2e-5 m apart: by
@@ -191,12 +193,12 @@ def test_refinement_gradient_matches_finite_differences(setup):
     # crops only h of 2e-6 to 3e-6 does (axis 0: analytic -0.616; h = 1e-6, 2e-6, 3e-6, 1e-5:
     # -0.572, -0.618, -0.596, -0.573; below 2e-6 float32 rounding of the loss shows), within
     # 4 % on every axis, so 8 % there.
-    for m, marn_vars, steps, rtol in (
-        (narrow, narrow_marn, (3e-6, 1e-5), 0.05),
-        (model, variables["marn"], (2e-6, 3e-6), 0.08),
+    tiny_loss = loss_of(model, variables["marn"])
+    g_tiny = np.asarray(jax.grad(tiny_loss)(t0)).ravel()
+    for loss, g, steps, rtol in (
+        (narrow_loss, g_narrow, (3e-6, 1e-5), 0.05),
+        (tiny_loss, g_tiny, (2e-6, 3e-6), 0.08),
     ):
-        loss = loss_of(m, marn_vars)
-        g = np.asarray(jax.grad(loss)(t0)).ravel()
         for h in steps:
             for axis in range(3):
                 e = jnp.zeros_like(t0).at[..., axis].set(h)
