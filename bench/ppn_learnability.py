@@ -88,8 +88,7 @@ def score_fn(model: PoseModel):
         c_pr, _ = geometry.center_from_translation(t_c, K_416[:, None])
         centre_px = jnp.linalg.norm(c_pr - c_gt, axis=-1)
         depth_pct = 100.0 * jnp.abs(t_c[..., 2] - t_gt[..., 2]) / jnp.maximum(t_gt[..., 2], 1e-6)
-        cos = (jnp.trace(jnp.swapaxes(R_c, -1, -2) @ R_gt, axis1=-2, axis2=-1) - 1.0) / 2.0
-        rot_deg = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
+        rot_deg = geometry.rotation_error_deg(R_c, R_gt)
         pts = objects.meshes.points[obj_idx]
         sym = objects.symmetric[obj_idx]
         diam = objects.meshes.diameter[obj_idx]
