@@ -12,6 +12,7 @@
 #   bash bench/gpu_session.sh learn   # bench/marn_learnability.py variants side by side
 #   bash bench/gpu_session.sh ppn     # bench/ppn_learnability.py variants side by side
 #   bash bench/gpu_session.sh regress # bench/update_regression.py variants side by side
+#   bash bench/gpu_session.sh flow    # python -m jaxpose.pretrain_flow variants side by side
 set -uo pipefail
 OUT=${OUT:-bench/results/gpu}
 mkdir -p "$OUT"
@@ -114,6 +115,30 @@ from jaxpose.data.datasets import build_datasets; build_datasets(load_config('co
     wait
   done
   tar czf "$OUT/$mode.tgz" -C "$OUT" $mode && rm -r "$OUT/$mode"
+  ;;
+flow)
+  # FlowNetS pre-training variants side by side (FLOW_VARIANTS="name args...;..." with
+  # pretrain_flow options and config overrides; FLOW_ARGS shared options, FLOW_DATA shared
+  # dataset overrides, generated first); each
+  # writes runs/flow_<name> (kept on the machine for a following `learn` call's
+  # train.init_from=runs/flow_<name>) and its log and JSON go to flow.tgz
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  mkdir -p "$OUT/flow" runs
+  $py -c "import sys; from jaxpose.config import load_config; \
+from jaxpose.data.datasets import build_datasets; build_datasets(load_config('configs/tiny', sys.argv[1:]))" \
+    ${FLOW_DATA:-} 2>&1 | tail -1
+  IFS=';' read -ra variants <<< "${FLOW_VARIANTS:?name args;name args;...}"
+  for v in "${variants[@]}"; do
+    name=${v%% *}; args=${v#* }
+    rm -rf "runs/flow_$name"
+    ( timeout $((${FLOW_MINUTES:-5} * 60 + 150)) $py -m jaxpose.pretrain_flow --config configs/tiny \
+        --out "runs/flow_$name" --minutes ${FLOW_MINUTES:-5} ${FLOW_ARGS:-} $args ${FLOW_DATA:-} \
+        > "$OUT/flow/$name.log" 2>&1
+      cp "runs/flow_$name/pretrain_flow.json" "$OUT/flow/$name.json" 2>/dev/null
+      grep "val @" "$OUT/flow/$name.log" | sed "s/^/$name /" ) &
+  done
+  wait
+  tar czf "$OUT/flow.tgz" -C "$OUT" flow && rm -r "$OUT/flow"
   ;;
 regress)
   # bench/update_regression.py variants side by side on one set of cut tuples (cut once, here);

@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import add_learnability_args, learnability_setup  # noqa: E402
 from jaxpose import compile_options, geometry, losses  # noqa: E402
-from jaxpose.checkpoints import init_key, make_optimizer  # noqa: E402
+from jaxpose.checkpoints import graft_pretrained, init_key, make_optimizer  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.objective import (  # noqa: E402
     compute_losses,
@@ -126,6 +126,8 @@ def main(argv=None) -> None:
     )
     optimizer = make_optimizer(cfg, steps_per_epoch, "marn")
     variables = model.init(init_key(cfg.train.seed))
+    if cfg.train.init_from:  # e.g. a FlowNetS from `python -m jaxpose.pretrain_flow`
+        variables, _ = graft_pretrained(variables, cfg.train.init_from)
     opt_state = optimizer.init(variables["marn"]["params"])
 
     @compile_options.jit

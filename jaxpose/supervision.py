@@ -149,3 +149,49 @@ def attention_peak(attention: Array, mask: Array) -> Array:
     peak = jnp.max(attention.reshape(attention.shape[:-3] + (hw, -1)), axis=-2) * hw
     m = jnp.broadcast_to(jnp.asarray(mask, bool)[..., None], peak.shape)
     return jnp.sum(jnp.where(m, peak, 0.0)) / jnp.maximum(jnp.sum(m), 1)
+
+
+# FlowNet's weights of its multi-scale loss (Dosovitskiy et al. 2015; FlowNetPytorch), by level
+FLOWNET_LEVEL_WEIGHTS = {2: 0.32, 3: 0.08, 4: 0.02, 5: 0.01, 6: 0.005}
+
+
+def pool_flow(flow_gt: Array, valid: Array, factor: int) -> tuple[Array, Array]:
+    """The true flow at 1 / `factor` resolution: the mean over the valid pixels of each
+    factor x factor block. flow_gt (N, H, W, 2), valid (N, H, W) bool, H and W divisible by
+    `factor` -> flow (N, H / f, W / f, 2) (0 where a block has no valid pixel), valid (N, h, w)."""
+    n, h, w = valid.shape
+    f = factor
+    v = valid.astype(flow_gt.dtype).reshape(n, h // f, f, w // f, f)
+    total = jnp.sum(v[..., None] * flow_gt.reshape(n, h // f, f, w // f, f, 2), axis=(2, 4))
+    count = jnp.sum(v, axis=(2, 4))
+    return total / jnp.maximum(count, 1.0)[..., None], count > 0
+
+
+def multiscale_flow_loss(
+    pyramid: dict[int, Array],
+    flow_gt: Array,
+    valid: Array,
+    mask: Array,
+    div_flow: float,
+    weights: dict[int, float] | None = None,
+) -> tuple[Array, dict[int, Array]]:
+    """FlowNet's multi-scale loss on FlowNetS's raw predictions, with a sparse target.
+
+    pyramid: level K -> (N, H / 2^K, W / 2^K, 2) in input pixels / div_flow (the `flowK` that
+    FlowNetS sows); flow_gt (N, H, W, 2) pixels and valid (N, H, W) from `true_flow`; mask
+    (N,) bool. Each level's target is the true flow pooled over the valid pixels of each
+    2^K block (`pool_flow`); its end-point error is in crop widths as `flow_loss`'s. Returns
+    the weighted mean over levels (`weights`, default FlowNet's, normalised to sum to 1) and
+    the per-level errors.
+    """
+    weights = FLOWNET_LEVEL_WEIGHTS if weights is None else weights
+    width = flow_gt.shape[2]
+    per_level, total, wsum = {}, 0.0, 0.0
+    for level, pred in pyramid.items():
+        target, ok = pool_flow(flow_gt, valid, 2**level)
+        epe = geometry.safe_norm(pred * div_flow - target, axis=-1) / width
+        m = ok & jnp.asarray(mask, bool)[:, None, None]
+        per_level[level] = jnp.sum(jnp.where(m, epe, 0.0)) / jnp.maximum(jnp.sum(m), 1)
+        total = total + weights[level] * per_level[level]
+        wsum += weights[level]
+    return total / wsum, per_level

@@ -94,7 +94,10 @@ class FlowNetS(nn.Module):
     x_render, x_image: (B, H, W, 3) float RGB in [0, 1], same shape; mask (B,) bool: the
     samples that count in the batch statistics (`batch_norm=True`, training mode).
     Returns flow_r_to_im (B, H, W, 2) float32, (dx, dy) in pixels of the input resolution.
-    `width` scales all channel counts except the 2 flow channels.
+    `width` scales all channel counts except the 2 flow channels. With the "intermediates"
+    collection mutable, it also sows each level's raw prediction `flowK` (B, H / 2^K, W / 2^K, 2)
+    for K = 6 .. 2, in pixels of the input resolution / `div_flow` (FlowNet's multi-scale
+    training signal, `supervision.multiscale_flow_loss`).
     """
 
     width: float = 1.0
@@ -154,6 +157,7 @@ class FlowNetS(nn.Module):
 
         concat = outs["conv6_1"]
         flow = predict(concat, 6)
+        self.sow("intermediates", "flow6", flow)
         for name, ch, skip_name, level in DECODER_LAYERS:
             skip = outs[skip_name]
             flow_up = _crop_like(
@@ -164,6 +168,7 @@ class FlowNetS(nn.Module):
             )
             concat = jnp.concatenate([skip, deconv, flow_up], axis=-1)
             flow = predict(concat, level)
+            self.sow("intermediates", f"flow{level}", flow)
 
         flow = resize_bilinear(flow.astype(jnp.float32), (h, w))
         return flow * jnp.float32(self.div_flow)

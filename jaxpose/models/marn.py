@@ -157,6 +157,17 @@ class MARN(nn.Module):
     pose_width: float | None = None  # the pose block's own width (None: `width`)
     flow_width: float | None = None  # FlowNetS's own width (None: `width`)
 
+    @nn.nowrap
+    def flownet(self, name: str | None = None) -> FlowNetS:
+        """The FlowNetS of this MARN (its `flow_width` or `width`, its batch-norm layout); its
+        parameters are MARN's ``flownet`` subtree (`jaxpose.pretrain_flow` trains it alone)."""
+        return FlowNetS(
+            width=self.width if self.flow_width is None else self.flow_width,
+            batch_norm=self.flownet_batch_norm,
+            dtype=self.dtype,
+            name=name,
+        )
+
     def _check_inputs(self, render: jnp.ndarray, image: jnp.ndarray) -> None:
         if self.variant not in (1, 2, 3, 4):
             raise ValueError(f"MARN.variant must be 1, 2, 3 or 4, got {self.variant}")
@@ -191,13 +202,9 @@ class MARN(nn.Module):
         if self.variant == 1:
             x = jnp.concatenate([F_im, F_r], axis=-1)
         else:
-            flownet = FlowNetS(
-                width=self.width if self.flow_width is None else self.flow_width,
-                batch_norm=self.flownet_batch_norm,
-                dtype=self.dtype,
-                name="flownet",
+            flow = self.flownet(name="flownet")(render, image, train=train, mask=mask).astype(
+                jnp.float32
             )
-            flow = flownet(render, image, train=train, mask=mask).astype(jnp.float32)
             F_w = warp(F_r, flow)
             F_im_plus = jnp.concatenate(
                 [F_im, (flow * self.flow_feature_scale).astype(F_im.dtype)], axis=-1
