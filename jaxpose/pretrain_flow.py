@@ -56,8 +56,9 @@ def flow_pairs(
     batch: image (B, H, W, 3), K (B, 3, 3), obj_idx (B, O), R (B, O, 3, 3), t (B, O, 3),
     obj_valid (B, O). Each instance is perturbed `copies` times (`training_perturbation`).
     Returns render, real (N, S, S, 3) crops (render at the perturbed pose, real crop cut for
-    it), depth (N, S, S) metres of the render (0 off the object), flow (N, S, S, 2) pixels and valid (N, S, S) from `supervision.true_flow`, mask (N,)
-    (a real instance whose crop is in view).
+    it), depth (N, S, S) metres of the render (0 off the object), flow (N, S, S, 2) pixels and
+    valid (N, S, S) from `supervision.true_flow`, mask (N,) (a real instance whose crop is in
+    view).
     """
     s = cfg.pipeline.crop_size
     rep = lambda x: jnp.repeat(x, copies, axis=1)  # noqa: E731  (B, O, ...) -> (B, O * c, ...)
