@@ -1,13 +1,14 @@
 """Does MARN learn to refine? Trained on the training split, scored on images it never saw.
 
-MARN alone (PPN untouched) trains on fresh batches of the training split (augmented as the
-config says), from perturbed ground truth only (`train.marn_gt_fraction=1`), on the objective
-of `jaxpose.objective` (`compute_losses`: gamma L_ref + kappa L_orth + the config's L_update and
-L_flow weights; PPN's terms carry no gradient here), with BatchNorm in training mode and the
-optimiser and schedule of `checkpoints.make_optimizer`. Every `--score-every` steps it scores
-held-out images (`--score val`: the last `--val-scenes` scenes of the training split, which
-training then leaves out; `--score test`: the test split) in inference mode: each
-ground-truth pose perturbed as in training with fixed keys, then refined. The answer is
+MARN alone (PPN does not run: `compute_losses(ppn=False)`) trains on fresh batches of the
+training split (augmented as the config says), from perturbed ground truth only, on the
+objective of `jaxpose.objective` (gamma L_ref + kappa L_orth + the config's L_update and L_flow
+weights: the MARN terms of `train.py`'s with `train.marn_gt_fraction=1`), with BatchNorm in
+training mode and the optimiser and schedule of `checkpoints.make_optimizer`. Every
+`--score-every` steps it scores held-out images (`--score val`: the last `--val-scenes` scenes
+of the training split, which training then leaves out; `--score test`: the test split) in
+inference mode: each ground-truth pose perturbed as in training with fixed keys, then refined.
+The answer is
 ratio = L_ref / L_ref_input per iteration (1.0: no refinement learned) and ADD(-S) accuracy
 (10 % of the diameter) of the perturbed input and after each iteration.
 
@@ -137,7 +138,15 @@ def main(argv=None) -> None:
         def loss_fn(params):
             v = {**variables, "marn": {**marn, "params": params}}
             total, (terms, new_vars) = compute_losses(
-                model, v, objects, batch, key, lambdas_for_epoch(cfg, 0), True, orth_scale(cfg, i)
+                model,
+                v,
+                objects,
+                batch,
+                key,
+                lambdas_for_epoch(cfg, 0),
+                True,
+                orth_scale(cfg, i),
+                ppn=False,
             )
             return total, (terms, new_vars["marn"])
 

@@ -160,13 +160,17 @@ def compute_losses(
     lambdas: jax.Array,
     train: bool = True,
     orth_scale: jax.Array | float = 1.0,
+    ppn: bool = True,
 ) -> tuple[jax.Array, tuple[dict[str, jax.Array], Any]]:
     """L_total of one batch and its terms; also the variables with updated batch statistics.
 
     batch: image (B, H, W, 3) [0, 1], K (B, 3, 3), obj_idx (B, O), R (B, O, 3, 3), t (B, O, 3),
     obj_valid (B, O), conf (B, S, S, C), cell_mask (B, S, S, C). lambdas: (lambda_obj,
     lambda_noobj) as a traced (2,) array so the schedule does not recompile; orth_scale
-    multiplies kappa (the `loss.orth_warmup_steps` ramp).
+    multiplies kappa (the `loss.orth_warmup_steps` ramp). `ppn=False` (MARN trained alone)
+    leaves PPN out: no L_pose or L_conf, PPN's variables returned as given, and MARN refines
+    the perturbed ground truth that `marn_training_inputs` would draw with the same key (its
+    MARN terms equal those of `ppn=True` with `train.marn_gt_fraction=1`).
     """
     cfg = model.cfg
     lc = cfg.loss
@@ -177,25 +181,29 @@ def compute_losses(
     symmetric = objects.symmetric[obj_idx]
     diameter = objects.meshes.diameter[obj_idx]
 
-    image_416, K_416 = prepare_ppn_input(images, K)
-    out, ppn_vars = _apply_train(model.ppn, variables["ppn"], image_416, train)
-    R_ppn, t_ppn, c_ppn, z_ppn = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
-    L_pose, pose_parts = ppn_pose_loss(
-        R_ppn, t_ppn, c_ppn, z_ppn, K_416, R_gt, t_gt, points, symmetric, valid, cfg
-    )
-    L_conf = losses.conf_loss(
-        out["conf"].astype(jnp.float32),
-        batch["conf"],
-        batch["cell_mask"],
-        lambda_obj=lambdas[0],
-        lambda_noobj=lambdas[1],
-    )
-
-    R0, t0, use_gt = marn_training_inputs(key, R_ppn, t_ppn, R_gt, t_gt, diameter, cfg)
+    terms, pose_parts, ppn_vars = {}, {}, variables["ppn"]
+    if ppn:
+        image_416, K_416 = prepare_ppn_input(images, K)
+        out, ppn_vars = _apply_train(model.ppn, variables["ppn"], image_416, train)
+        R_ppn, t_ppn, c_ppn, z_ppn = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
+        terms["pose"], pose_parts = ppn_pose_loss(
+            R_ppn, t_ppn, c_ppn, z_ppn, K_416, R_gt, t_gt, points, symmetric, valid, cfg
+        )
+        terms["conf"] = losses.conf_loss(
+            out["conf"].astype(jnp.float32),
+            batch["conf"],
+            batch["cell_mask"],
+            lambda_obj=lambdas[0],
+            lambda_noobj=lambdas[1],
+        )
+        R0, t0, use_gt = marn_training_inputs(key, R_ppn, t_ppn, R_gt, t_gt, diameter, cfg)
+    else:
+        k_perturb, _ = jax.random.split(key)  # the key marn_training_inputs perturbs with
+        R0, t0 = training_perturbation(k_perturb, R_gt, t_gt, diameter, cfg)
+        use_gt = jnp.ones(valid.shape, bool)
     R0, t0, ok0 = sanitize_pose(R0, t0, cfg.pipeline.min_t_z_m)
 
     iters = cfg.train.train_iterations
-    terms = {"pose": L_pose, "conf": L_conf}
     marn_vars = variables["marn"]
     if iters > 0:
         n = obj_idx.size

@@ -63,8 +63,9 @@ def test_flownet_sows_the_pyramid_its_output_is_made_of():
     flownet = PoseModel(cfg=cfg, num_classes=2).marn.flownet()
     x = jax.random.uniform(jax.random.PRNGKey(0), (2, 64, 64, 3))
     y = jax.random.uniform(jax.random.PRNGKey(1), (2, 64, 64, 3))
-    variables = flownet.init(jax.random.PRNGKey(2), x, y)
-    flow, state = flownet.apply(variables, x, y, mutable=["intermediates"])
+    variables = jax.jit(flownet.init)(jax.random.PRNGKey(2), x, y)
+    apply = jax.jit(flownet.apply, static_argnames="mutable")
+    flow, state = apply(variables, x, y, mutable=("intermediates",))
     levels = {k: v[0] for k, v in state["intermediates"].items()}
     assert {k: v.shape for k, v in levels.items()} == {
         f"flow{k}": (2, 64 >> k, 64 >> k, 2) for k in (6, 5, 4, 3, 2)
@@ -72,7 +73,7 @@ def test_flownet_sows_the_pyramid_its_output_is_made_of():
     # the output is flow2, bilinearly up-sampled (half-pixel) and times div_flow
     up = jax.image.resize(levels["flow2"], (2, 64, 64, 2), "bilinear") * flownet.div_flow
     np.testing.assert_allclose(np.asarray(flow), np.asarray(up), rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(flownet.apply(variables, x, y)), np.asarray(flow))
+    np.testing.assert_array_equal(np.asarray(apply(variables, x, y)), np.asarray(flow))
 
 
 def _batch(root, cfg, objects):
@@ -115,7 +116,8 @@ def test_pretrain_flow_writes_what_train_grafts(tiny_dataset_root, tmp_path, cap
 
     cfg = load_config("configs/tiny", [*overrides, f"train.init_from={out}"])
     model = PoseModel(cfg=cfg, num_classes=8)
-    fresh = model.init(init_key(0))
+    crop = jnp.zeros((1, 64, 64, 3))
+    fresh = {"marn": dict(jax.jit(model.marn.init)(init_key(0), crop, crop))}  # PPN: untouched
     grafted, targets = graft_pretrained(fresh, cfg.train.init_from)
     assert targets == [("marn", "flownet")]
     from jaxpose.convert import load_variables

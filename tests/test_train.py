@@ -72,6 +72,42 @@ def test_one_step_changes_parameters_and_reports_terms(step_setup):
     assert int(new.step) == 1
 
 
+def test_marn_alone_skips_ppn_with_the_same_marn_objective(step_setup):
+    """compute_losses(ppn=False), as bench/marn_learnability.py trains MARN alone: no PPN
+    terms, PPN's variables as given, and MARN's terms and gradient those of the joint
+    objective with every MARN input drawn from perturbed ground truth (same key)."""
+    cfg, objects, batch, state, _ = step_setup
+    cfg = override(cfg, **{"train.marn_gt_fraction": 1.0})
+    model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
+    key, lambdas = jax.random.PRNGKey(5), lambdas_for_epoch(cfg, 0)
+
+    def marn_loss(marn_params, ppn):
+        v = {**state.variables, "marn": {**state.variables["marn"], "params": marn_params}}
+        total, (terms, new_vars) = compute_losses(
+            model, v, objects, batch, key, lambdas, train=True, ppn=ppn
+        )
+        marn_terms = {k: v for k, v in terms.items() if k not in ("L_pose", "L_conf")}
+        marn_total = total - (cfg.loss.alpha * terms.get("L_pose", 0.0)
+                              + cfg.loss.beta * terms.get("L_conf", 0.0))  # fmt: skip
+        return marn_total, (marn_terms, terms, new_vars)
+
+    fn = jax.jit(jax.value_and_grad(marn_loss, has_aux=True), static_argnums=1)
+    params = state.variables["marn"]["params"]
+    (l_joint, (m_joint, _, _)), g_joint = fn(params, True)
+    (l_alone, (m_alone, terms, new_vars)), g_alone = fn(params, False)
+    assert "L_pose" not in terms and "L_conf" not in terms
+    assert float(m_alone["marn_ppn_share"]) == 0.0
+    for k in ("L_ref", "L_ref_input", "L_update", "L_flow", "L_total"):
+        np.testing.assert_allclose(float(m_alone[k] if k != "L_total" else l_alone),
+                                   float(m_joint[k] if k != "L_total" else l_joint),
+                                   rtol=1e-5, err_msg=k)  # fmt: skip
+    for a, b in zip(jax.tree.leaves(g_alone), jax.tree.leaves(g_joint), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
+    for a, b in zip(jax.tree.leaves(new_vars["ppn"]), jax.tree.leaves(state.variables["ppn"]),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_frozen_flownet_and_nan_step_leave_parameters(step_setup):
     cfg, objects, batch, state, step = step_setup
     new, _ = step(state, objects, batch, lambdas_for_epoch(cfg, 0), np.float32(0.0))
