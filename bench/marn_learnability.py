@@ -53,7 +53,9 @@ def score_fn(model: PoseModel, iterations: int):
 
     The errors are a dict of (T + 1, N) arrays, stage 0 the perturbed input: "dist" ADD(-S) m,
     and its parts: "lateral" m (the image-plane error, |t_xy / t_z - t_xy* / t_z*| t_z*),
-    "depth" m (|t_z - t_z*|) and "rot" deg.
+    "depth" m (|t_z - t_z*|) and "rot" deg; and (1, N) "oracle_*": ADD(-S) m of the input with
+    its image-plane error, its translation error, or its image-plane and rotation errors
+    removed.
     """
 
     @compile_options.jit
@@ -70,9 +72,22 @@ def score_fn(model: PoseModel, iterations: int):
         R_g, t_g = R.reshape(n, 3, 3), t.reshape(n, 3)
         R_it = jnp.moveaxis(ref.R_iters, 1, 0)  # (T + 1, N, 3, 3)
         t_it = jnp.moveaxis(ref.t_iters, 1, 0)  # (T + 1, N, 3)
-        d_add = losses.add_distance(R_it, t_it, R_g, t_g, pts)
-        d_adds = losses.adds_distance(R_it, t_it, R_g, t_g, pts)
-        dist = jnp.where(sym[None], d_adds, d_add)
+
+        def add_s(R_x, t_x):
+            d_add = losses.add_distance(R_x, t_x, R_g, t_g, pts)
+            d_adds = losses.adds_distance(R_x, t_x, R_g, t_g, pts)
+            return jnp.where(jnp.broadcast_to(sym, d_add.shape), d_adds, d_add)
+
+        dist = add_s(R_it, t_it)
+        # the input with parts of its error removed: what a perfect refinement of only those
+        # parts would score (the image-plane part: the true centre at the input's depth)
+        R_in, t_in = R_it[0], t_it[0]
+        t_lat = jnp.concatenate([t_g[:, :2] / t_g[:, 2:] * t_in[:, 2:], t_in[:, 2:]], -1)
+        oracle = {
+            "lateral": add_s(R_in, t_lat),
+            "translation": add_s(R_in, t_g),
+            "lateral_rotation": add_s(R_g, t_lat),
+        }
         z, z_g = jnp.maximum(t_it[..., 2:], 1e-6), t_g[None, :, 2:]
         errors = {
             "dist": dist,
@@ -80,6 +95,7 @@ def score_fn(model: PoseModel, iterations: int):
             "depth": jnp.abs(t_it[..., 2] - t_g[None, :, 2]),
             "rot": geometry.rotation_error_deg(R_it, R_g[None]),
         }
+        errors |= {f"oracle_{k}": v[None] for k, v in oracle.items()}  # (1, N)
         valid = batch["obj_valid"].reshape(n) & ref.valid
         return errors, valid, diameter.reshape(n)
 
@@ -89,7 +105,8 @@ def score_fn(model: PoseModel, iterations: int):
 def score(run, marn_vars, objects, batches) -> dict:
     """Per stage (index 0 = the perturbed input): mean ADD(-S) (L_ref_m), its ratio to the
     input's, ADD(-S) accuracy at 10 % of the diameter, and the mean lateral / depth error in %
-    of the diameter and the mean rotation error in degrees (what is and is not learned)."""
+    of the diameter and the mean rotation error in degrees (what is and is not learned); the
+    oracle ratios of `score_fn`'s oracle poses (what removing one part alone can give)."""
     parts, valids, diams = [], [], []
     for k, batch in enumerate(batches):
         e, v, diam = jax.device_get(run(marn_vars, objects, batch, jax.random.PRNGKey(10_000 + k)))
@@ -99,6 +116,8 @@ def score(run, marn_vars, objects, batches) -> dict:
     diam = np.concatenate(diams)[keep]
     d = e["dist"]
     mean = d.mean(axis=1)
+    oracle = {k[len("oracle_") :]: float(v.mean() / max(mean[0], 1e-12))
+              for k, v in e.items() if k.startswith("oracle_")}  # fmt: skip
     return {
         "instances": int(d.shape[1]),
         "L_ref_m": mean.tolist(),  # per stage, index 0 = the perturbed input
@@ -107,6 +126,8 @@ def score(run, marn_vars, objects, batches) -> dict:
         "lateral_pct": (100.0 * (e["lateral"] / diam[None]).mean(axis=1)).tolist(),
         "depth_pct": (100.0 * (e["depth"] / diam[None]).mean(axis=1)).tolist(),
         "rot_deg": e["rot"].mean(axis=1).tolist(),
+        # the ratio a refinement that removed only those parts of the input's error would get
+        "oracle_ratio": oracle,
     }
 
 
@@ -171,6 +192,9 @@ def main(argv=None) -> None:
         )
         print(f"  score @ {i:>5} ({s['instances']} inst, {args.score}): ratio {ratios}   "
               f"ADD(-S) input..iter {accs}   {parts}", flush=True)  # fmt: skip
+        if i == 0:
+            oracle = ", ".join(f"{k} {v:.3f}" for k, v in s["oracle_ratio"].items())
+            print(f"  ratio if only these parts of the input's error were removed: {oracle}")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"meta": meta, "rows": rows, "scores": scores}, indent=1))
 
