@@ -130,8 +130,8 @@ def ppn_pose_in_range(
 
 def marn_training_inputs(
     key: jax.Array,
-    R_ppn: jax.Array,
-    t_ppn: jax.Array,
+    R_ppn: jax.Array | None,
+    t_ppn: jax.Array | None,
     R_gt: jax.Array,
     t_gt: jax.Array,
     diameter_m: jax.Array,
@@ -139,10 +139,17 @@ def marn_training_inputs(
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The poses MARN refines in training, per instance (...): perturbed ground truth (no
     gradient) with probability `train.marn_gt_fraction`, else PPN's pose (gradient into PPN),
-    which `train.marn_ppn_in_range_only` admits only within the perturbation range.
+    which `train.marn_ppn_in_range_only` admits only within the perturbation range; R_ppn and
+    t_ppn None (MARN trained alone): the perturbed ground truth of every instance.
     R (..., 3, 3), t (..., 3), diameter (...) -> R0, t0, use_gt bool (...)."""
     k_perturb, k_mix = jax.random.split(key)
     R_pert, t_pert = training_perturbation(k_perturb, R_gt, t_gt, diameter_m, cfg)
+    if R_ppn is None:
+        return (
+            jax.lax.stop_gradient(R_pert),
+            jax.lax.stop_gradient(t_pert),
+            jnp.ones(R_gt.shape[:-2], bool),
+        )
     use_gt = jax.random.bernoulli(k_mix, cfg.train.marn_gt_fraction, R_gt.shape[:-2])
     if cfg.train.marn_ppn_in_range_only:
         use_gt = use_gt | ~ppn_pose_in_range(R_ppn, t_ppn, R_gt, t_gt, diameter_m, cfg)
@@ -169,8 +176,8 @@ def compute_losses(
     lambda_noobj) as a traced (2,) array so the schedule does not recompile; orth_scale
     multiplies kappa (the `loss.orth_warmup_steps` ramp). `ppn=False` (MARN trained alone)
     leaves PPN out: no L_pose or L_conf, PPN's variables returned as given, and MARN refines
-    the perturbed ground truth that `marn_training_inputs` would draw with the same key (its
-    MARN terms equal those of `ppn=True` with `train.marn_gt_fraction=1`).
+    perturbed ground truth only, drawn as with PPN (its MARN terms equal those of `ppn=True`
+    with `train.marn_gt_fraction=1`).
     """
     cfg = model.cfg
     lc = cfg.loss
@@ -182,6 +189,7 @@ def compute_losses(
     diameter = objects.meshes.diameter[obj_idx]
 
     terms, pose_parts, ppn_vars = {}, {}, variables["ppn"]
+    R_ppn = t_ppn = None
     if ppn:
         image_416, K_416 = prepare_ppn_input(images, K)
         out, ppn_vars = _apply_train(model.ppn, variables["ppn"], image_416, train)
@@ -196,11 +204,7 @@ def compute_losses(
             lambda_obj=lambdas[0],
             lambda_noobj=lambdas[1],
         )
-        R0, t0, use_gt = marn_training_inputs(key, R_ppn, t_ppn, R_gt, t_gt, diameter, cfg)
-    else:
-        k_perturb, _ = jax.random.split(key)  # the key marn_training_inputs perturbs with
-        R0, t0 = training_perturbation(k_perturb, R_gt, t_gt, diameter, cfg)
-        use_gt = jnp.ones(valid.shape, bool)
+    R0, t0, use_gt = marn_training_inputs(key, R_ppn, t_ppn, R_gt, t_gt, diameter, cfg)
     R0, t0, ok0 = sanitize_pose(R0, t0, cfg.pipeline.min_t_z_m)
 
     iters = cfg.train.train_iterations
