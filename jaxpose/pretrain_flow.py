@@ -161,6 +161,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--score-images", type=int, default=32)
     parser.add_argument("overrides", nargs="*", help="section.field=value")
     args = parser.parse_args(argv)
+    if args.val_scenes < 0:
+        raise SystemExit(f"--val-scenes: expected >= 0, got {args.val_scenes}")
     for name in ("steps", "perturbations", "score_every", "score_images"):
         if getattr(args, name) < 1:
             raise SystemExit(
@@ -181,6 +183,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def run(cfg: Config, args: argparse.Namespace, out: Path) -> dict[str, Any]:
+    """Pre-train `cfg`'s FlowNetS as `args` say (main's options), write `out`, return the log."""
     from jaxpose.data.bop import hold_out_scenes
     from jaxpose.data.datasets import build_datasets, make_augment
     from jaxpose.data.loader import Loader
@@ -188,7 +191,10 @@ def run(cfg: Config, args: argparse.Namespace, out: Path) -> dict[str, Any]:
     train_ds, _ = build_datasets(cfg)
     val_ds = None
     if args.val_scenes:
-        train_ds, val_ds = hold_out_scenes(train_ds, args.val_scenes)
+        try:
+            train_ds, val_ds = hold_out_scenes(train_ds, args.val_scenes)
+        except ValueError as e:
+            raise SystemExit(f"--val-scenes: {e}") from None
     objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     flownet = model.marn.flownet()

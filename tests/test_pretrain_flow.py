@@ -140,6 +140,10 @@ def test_pretrain_flow_writes_what_train_grafts(tiny_dataset_root, tmp_path, cap
 
     with pytest.raises(SystemExit, match="exists"):
         pretrain_flow.main([*argv, *overrides])
+    with pytest.raises(SystemExit, match="--val-scenes: .*hold out between 1 and 0 of the 1"):
+        # the conftest dataset has one training scene
+        pretrain_flow.main(["--config", "configs/tiny", "--out", str(tmp_path / "v"),
+                            "--val-scenes", "1", *overrides])  # fmt: skip
     with pytest.raises(SystemExit, match="no FlowNetS"):
         pretrain_flow.main(
             ["--config", "configs/tiny", "--out", str(tmp_path / "x"), "model.variant=1"]
