@@ -20,6 +20,12 @@ export PYTHONUNBUFFERED=1
 export PYTHONPATH=${PYTHONPATH:-}:$PWD
 py=${PYTHON:-python3}
 
+generate_tiny() {  # configs/tiny's dataset with these overrides, generated once before parallel runs
+  $py -c "import sys; from jaxpose.config import load_config; \
+from jaxpose.data.datasets import build_datasets; build_datasets(load_config('configs/tiny', sys.argv[1:]))" \
+    "$@" 2>&1 | tail -1
+}
+
 case "${1:?fps | fps-short | fps-min | train | torch}" in
 fps)
   nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv \
@@ -95,9 +101,7 @@ learn|ppn)
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   # LEARN_DATA: overrides that every variant shares (e.g. the dataset), LEARN_ARGS: bench options
   data=${LEARN_DATA:-}
-  $py -c "import sys; from jaxpose.config import load_config; \
-from jaxpose.data.datasets import build_datasets; build_datasets(load_config('configs/tiny', sys.argv[1:]))" \
-    $data 2>&1 | tail -1
+  generate_tiny $data
   common="--config configs/tiny --steps ${LEARN_STEPS:-2000} --minutes ${LEARN_MINUTES:-4} \
     --score-every ${LEARN_SCORE_EVERY:-500} --score-images 48 ${LEARN_ARGS:-}"
   run() {  # name, overrides...
@@ -124,9 +128,7 @@ flow)
   # train.init_from=runs/flow_<name>) and its log and JSON go to flow.tgz
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   mkdir -p "$OUT/flow" runs
-  $py -c "import sys; from jaxpose.config import load_config; \
-from jaxpose.data.datasets import build_datasets; build_datasets(load_config('configs/tiny', sys.argv[1:]))" \
-    ${FLOW_DATA:-} 2>&1 | tail -1
+  generate_tiny ${FLOW_DATA:-}
   IFS=';' read -ra variants <<< "${FLOW_VARIANTS:?name args;name args;...}"
   for v in "${variants[@]}"; do
     name=${v%% *}; args=${v#* }

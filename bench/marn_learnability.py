@@ -159,16 +159,9 @@ def main(argv=None) -> None:
         def loss_fn(params):
             v = {**variables, "marn": {**marn, "params": params}}
             total, (terms, new_vars) = compute_losses(
-                model,
-                v,
-                objects,
-                batch,
-                key,
-                lambdas_for_epoch(cfg, 0),
-                True,
-                orth_scale(cfg, i),
-                ppn=False,
-            )
+                model, v, objects, batch, key, lambdas_for_epoch(cfg, 0),
+                train=True, orth_scale=orth_scale(cfg, i), ppn=False,
+            )  # fmt: skip
             return total, (terms, new_vars["marn"])
 
         (_, (terms, new_marn)), grads = jax.value_and_grad(loss_fn, has_aux=True)(marn["params"])

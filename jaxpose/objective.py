@@ -306,31 +306,40 @@ def marn_supervision(
         )
     }
     if lc.flow_weight > 0 and model.cfg.model.variant >= 2:
-        s = p.crop_size
-        flat = lambda x: x.reshape(T * n, *x.shape[2:])  # noqa: E731
-        gt_render = render(
-            objects.meshes,
+        flat = lambda x: jax.lax.stop_gradient(x.reshape(T * n, *x.shape[2:]))  # noqa: E731
+        flow_gt, valid = rendered_true_flow(
+            objects,
             jnp.tile(obj_idx.reshape(n), T),
-            jnp.tile(R_gt, (T, 1, 1)),
-            jnp.tile(t_gt, (T, 1)),
+            flat(records.depth),
             flat(records.K_crop),
-            height=s,
-            width=s,
-            stop_gradient=True,
-        )
-        flow_gt, valid = supervision.true_flow(
-            flat(jax.lax.stop_gradient(records.depth)),
-            flat(jax.lax.stop_gradient(records.K_crop)),
-            flat(jax.lax.stop_gradient(records.R)),
-            flat(jax.lax.stop_gradient(records.t)),
+            flat(records.R),
+            flat(records.t),
             jnp.tile(R_gt, (T, 1, 1)),
             jnp.tile(t_gt, (T, 1)),
-            gt_render.depth,
         )
         out["flow"] = supervision.flow_loss(
             flat(records.marn["flow"]), flow_gt, valid, masks.reshape(T * n)
         )
     return out
+
+
+def rendered_true_flow(
+    objects: ObjectSet,
+    obj_idx: jax.Array,
+    depth: jax.Array,
+    K_crop: jax.Array,
+    R: jax.Array,
+    t: jax.Array,
+    R_gt: jax.Array,
+    t_gt: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """`supervision.true_flow` from the render at (R, t) to the real crop: the ground truth is
+    rendered through the same K_crop for its visibility test. obj_idx (N,); depth (N, S, S)
+    of the render at (R, t); K_crop, R (N, 3, 3); t (N, 3); R_gt, t_gt likewise -> flow
+    (N, S, S, 2) pixels, valid (N, S, S)."""
+    s = depth.shape[1]
+    gt = render(objects.meshes, obj_idx, R_gt, t_gt, K_crop, height=s, width=s, stop_gradient=True)
+    return supervision.true_flow(depth, K_crop, R, t, R_gt, t_gt, gt.depth)
 
 
 def _apply_train(module, variables, x, train):

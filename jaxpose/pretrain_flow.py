@@ -42,7 +42,7 @@ import optax
 
 from jaxpose import compile_options, convert, supervision
 from jaxpose.config import Config, ConfigError, load_config, to_dict
-from jaxpose.objective import device_batch, training_perturbation
+from jaxpose.objective import device_batch, rendered_true_flow, training_perturbation
 from jaxpose.objects import ObjectSet
 from jaxpose.pipeline import PoseModel, real_crops, sanitize_pose
 from renderers import render
@@ -73,8 +73,7 @@ def flow_pairs(
     flat = lambda x: x.reshape(n, *x.shape[2:])  # noqa: E731
     idx, R0, t0, R_gt, t_gt = flat(obj_idx), flat(R0), flat(t0), flat(R_gt), flat(t_gt)
     now = render(meshes, idx, R0, t0, K_crop, height=s, width=s, stop_gradient=True)
-    gt = render(meshes, idx, R_gt, t_gt, K_crop, height=s, width=s, stop_gradient=True)
-    flow, valid = supervision.true_flow(now.depth, K_crop, R0, t0, R_gt, t_gt, gt.depth)
+    flow, valid = rendered_true_flow(objects, idx, now.depth, K_crop, R0, t0, R_gt, t_gt)
     mask = flat(rep(batch["obj_valid"])) & flat(ok) & in_view
     return {"render": now.rgb, "depth": now.depth, "real": real, "flow": flow, "valid": valid,
             "mask": mask}  # fmt: skip

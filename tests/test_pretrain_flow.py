@@ -93,7 +93,7 @@ def test_flow_pairs_without_perturbation_have_zero_flow(tiny_dataset_root, tiny_
     b, o = batch["obj_idx"].shape
     assert pairs["render"].shape == pairs["real"].shape == (b * o * 3, 64, 64, 3)
     np.testing.assert_array_equal(
-        np.asarray(pairs["mask"]), np.repeat(batch["obj_valid"].reshape(-1), 3) & True
+        np.asarray(pairs["mask"]), np.repeat(batch["obj_valid"].reshape(-1), 3)
     )
     keep = np.asarray(pairs["mask"])
     assert keep.sum() >= 3
