@@ -44,7 +44,7 @@ from jaxpose.data.bop import hold_out_scenes
 from jaxpose.data.datasets import build_datasets, make_augment
 from jaxpose.data.loader import Loader
 from jaxpose.models.common import apply_module
-from jaxpose.objective import device_batch, training_perturbation
+from jaxpose.objective import device_batch, rendered_true_flow, training_perturbation
 from jaxpose.objects import ObjectSet
 from jaxpose.pipeline import MAX_DZ_LOG, PoseModel, real_crops
 from renderers import render
@@ -120,10 +120,9 @@ def main(argv=None) -> None:
         rendered = render(
             meshes, obj_idx.reshape(n), R0, t0, K_crop, height=s, width=s, stop_gradient=True
         )
-        gt = render(meshes, obj_idx.reshape(n), R, t, K_crop, height=s, width=s, stop_gradient=True)
         target = supervision.ideal_update(R0, t0, R, t, K_crop, zoom)
-        target["flow"], target["flow_valid"] = supervision.true_flow(
-            rendered.depth, K_crop, R0, t0, R, t, gt.depth
+        target["flow"], target["flow_valid"] = rendered_true_flow(
+            objects, obj_idx.reshape(n), rendered.depth, K_crop, R0, t0, R, t
         )
         valid = ok & batch["obj_valid"].reshape(n)
         return rendered.rgb, real, target, objects.symmetric[obj_idx].reshape(n), valid
