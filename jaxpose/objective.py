@@ -306,14 +306,15 @@ def marn_supervision(
         )
     }
     if lc.flow_weight > 0 and model.cfg.model.variant >= 2:
-        flat = lambda x: jax.lax.stop_gradient(x.reshape(T * n, *x.shape[2:]))  # noqa: E731
+        flat = lambda x: x.reshape(T * n, *x.shape[2:])  # noqa: E731
+        fixed = lambda x: jax.lax.stop_gradient(flat(x))  # noqa: E731  (the target's inputs)
         flow_gt, valid = rendered_true_flow(
             objects,
             jnp.tile(obj_idx.reshape(n), T),
-            flat(records.depth),
-            flat(records.K_crop),
-            flat(records.R),
-            flat(records.t),
+            fixed(records.depth),
+            fixed(records.K_crop),
+            fixed(records.R),
+            fixed(records.t),
             jnp.tile(R_gt, (T, 1, 1)),
             jnp.tile(t_gt, (T, 1)),
         )

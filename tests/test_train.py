@@ -72,6 +72,30 @@ def test_one_step_changes_parameters_and_reports_terms(step_setup):
     assert int(new.step) == 1
 
 
+def test_flow_loss_trains_flownet_only(step_setup):
+    """L_flow's gradient reaches FlowNetS (its prediction is the loss's argument; only the
+    target's inputs are held fixed) and nothing else: the pose block and the embedding do not
+    make the first iteration's flow."""
+    cfg, objects, batch, state, _ = step_setup
+    for multiscale in (False,):
+        c = override(cfg, **{"train.marn_gt_fraction": 1.0})
+        model = PoseModel(cfg=c, num_classes=objects.num_classes)
+
+        def flow_term(marn_params, model=model):
+            v = {**state.variables, "marn": {**state.variables["marn"], "params": marn_params}}
+            _, (terms, _) = compute_losses(
+                model, v, objects, batch, jax.random.PRNGKey(3), lambdas_for_epoch(c, 0),
+                train=True, ppn=False,
+            )  # fmt: skip
+            return terms["L_flow"]
+
+        loss, grads = jax.jit(jax.value_and_grad(flow_term))(state.variables["marn"]["params"])
+        assert np.isfinite(float(loss)) and float(loss) > 0
+        norms = {k: float(optax.global_norm(g)) for k, g in grads.items()}
+        assert norms["flownet"] > 0, (multiscale, norms)
+        assert norms["pose_block"] == 0 and norms["embedding"] == 0, (multiscale, norms)
+
+
 def test_marn_alone_skips_ppn_with_the_same_marn_objective(step_setup):
     """compute_losses(ppn=False), as bench/marn_learnability.py trains MARN alone: no PPN
     terms, PPN's variables as given, and MARN's terms and gradient those of the joint
