@@ -23,7 +23,7 @@ its ratio to zero flow's (1.0: nothing learnt).
 
 Output: `--out` is a `jaxpose.convert`-style folder (variables/ + convert_info.json with the
 target marn/flownet, which `train.init_from` grafts into MARN) plus `pretrain_flow.json` (the
-curve and the settings).
+curve and the settings; rewritten after each validation score, so a run cut off keeps its curve).
 """
 
 from __future__ import annotations
@@ -231,8 +231,14 @@ def run(cfg: Config, args: argparse.Namespace, out: Path) -> dict[str, Any]:
     log = {"config": args.config, "cfg": to_dict(cfg), "args": vars(args),
            "train_images": len(train_ds), "backend": jax.default_backend(),
            "train": [], "val": []}  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+
+    def write_log() -> None:  # after every score, so a run cut off keeps its curve
+        (out / "pretrain_flow.json").write_text(json.dumps(log, indent=2, default=str))
+
     if val_batches:
         log["val"].append(score(0))
+        write_log()
     print(" steps    loss   EPE cw  / zero      s", flush=True)
     t0 = time.time()
     window: list[dict[str, float]] = []
@@ -258,13 +264,14 @@ def run(cfg: Config, args: argparse.Namespace, out: Path) -> dict[str, Any]:
             window = []
         if val_batches and (i % args.score_every == 0 or last):
             log["val"].append(score(i))
+            write_log()
         if last:
             break
     log["steps"] = i
     info = {"target": ["marn", "flownet"], "source": "jaxpose.pretrain_flow",
             "config": args.config, "steps": i, "val": log["val"][-1:] }  # fmt: skip
     convert.save_variables(out, jax.device_get(variables), info)
-    (out / "pretrain_flow.json").write_text(json.dumps(log, indent=2, default=str))
+    write_log()
     print(f"wrote {out} (train.init_from={out})", flush=True)
     return log
 
