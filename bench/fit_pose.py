@@ -167,7 +167,7 @@ def main(argv=None) -> None:
     ap.add_argument("--iterations", type=int, default=2, help="MARN iterations (--checkpoint)")
     ap.add_argument("--out", default=None)
     ap.add_argument("overrides", nargs="*", help="config overrides section.field=value")
-    a = ap.parse_args(argv)
+    a = ap.parse_intermixed_args(argv)  # overrides may sit between options
     cfg = load_config(a.config, a.overrides)
     _, test_ds = build_datasets(cfg)
     objects = ObjectSet.from_dataset(test_ds, cfg.loss.num_points)

@@ -135,7 +135,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_learnability_args(parser, score_every=250)
     parser.add_argument("--iterations", type=int, default=2, help="iterations when scoring")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may sit between options
     out = Path(args.out or f"bench/results/marn_learnability_{jax.default_backend()}.json")
 
     cfg = load_config(args.config, ["train.marn_gt_fraction=1.0", *args.overrides])

@@ -153,7 +153,7 @@ def main(argv=None) -> None:
     parser.add_argument("--precise-bn", type=int, default=0, metavar="N",
                         help="also score with batch-norm statistics recomputed for the current "
                         "weights over N training batches (jaxpose.batch_stats)")  # fmt: skip
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may sit between options
     out = Path(args.out or f"bench/results/ppn_learnability_{jax.default_backend()}.json")
 
     cfg = load_config(args.config, [*args.overrides, "train.train_iterations=0"])

@@ -88,7 +88,7 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default=None)
     p.add_argument("overrides", nargs="*", help="config overrides for every config")
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)  # overrides may sit between options
     if args.compiler_options == "off":
         compile_options.compiler_options.cache_clear()
         os.environ[compile_options.ENV_SWITCH] = "0"

@@ -90,7 +90,7 @@ def main(argv=None) -> None:
     )
     ap.add_argument("--out", default=None)
     ap.add_argument("overrides", nargs="*", help="config overrides section.field=value")
-    a = ap.parse_args(argv)
+    a = ap.parse_intermixed_args(argv)  # overrides may sit between options
     extra = ["train.perturb_rot_deg_min=0", "train.perturb_rot_deg_max=0"] if a.trans_only else []
     cfg = load_config(a.config, ["train.marn_gt_fraction=1.0", *extra, *a.overrides])
     p = cfg.pipeline

@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--score-every", type=int, default=500)
     parser.add_argument("--score-images", type=int, default=32)
     parser.add_argument("overrides", nargs="*", help="section.field=value")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may sit between options
     if args.val_scenes < 0:
         raise SystemExit(f"--val-scenes: expected >= 0, got {args.val_scenes}")
     for name in ("steps", "perturbations", "score_every", "score_images"):

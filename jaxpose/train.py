@@ -537,7 +537,7 @@ def main(argv: list[str] | None = None) -> None:
         help="continue from the latest checkpoint, or start a new run if --workdir has none",
     )
     parser.add_argument("overrides", nargs="*", help="section.field=value")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may sit between options
     try:
         cfg = load_config(args.config, args.overrides)
     except ConfigError as e:

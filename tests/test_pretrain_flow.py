@@ -107,8 +107,8 @@ def test_flow_pairs_without_perturbation_have_zero_flow(tiny_dataset_root, tiny_
 def test_pretrain_flow_writes_what_train_grafts(tiny_dataset_root, tmp_path, capsys):
     out = tmp_path / "flownet"
     overrides = [*dataset_overrides(tiny_dataset_root), "data.num_workers=0", "data.augment=false"]
-    argv = ["--config", "configs/tiny", "--out", str(out), "--steps", "3", "--val-scenes", "0"]
-    pretrain_flow.main([*argv, *overrides])
+    argv = ["--config", "configs/tiny", "--out", str(out), "--steps", "3"]
+    pretrain_flow.main([*argv, *overrides, "--val-scenes", "0"])  # overrides between options
     log = json.loads((out / "pretrain_flow.json").read_text())
     assert log["steps"] == 3 and log["train"][-1]["step"] == 3
     assert np.isfinite(log["train"][-1]["loss"])
