@@ -120,6 +120,9 @@ class LossConfig:
     # its noisy gradient swamps the translation terms (bench/NOTES.md, issue 13)
     update_rot_weight: float = 1.0
     flow_weight: float = 0.0
+    # L_flow as FlowNet trains (`supervision.multiscale_flow_loss` on FlowNetS's flow6..flow2)
+    # instead of the end-point error of its full-resolution output alone
+    flow_multiscale: bool = False
     orth_warmup_steps: int = 0  # kappa ramps linearly from 0 over these steps
 
 

@@ -214,8 +214,9 @@ def compute_losses(
         mask = (valid & ok0).reshape(n)
         # padded object slots stay out of MARN's batch statistics
         ref = refine(
-            model, marn_vars, objects, images, K, R0, t0, obj_idx, iters, train, instance_mask=mask
-        )
+            model, marn_vars, objects, images, K, R0, t0, obj_idx, iters, train,
+            instance_mask=mask, flow_pyramid=lc.flow_multiscale and lc.flow_weight > 0,
+        )  # fmt: skip
         marn_vars = ref.marn_variables
         pts = points.reshape(n, *points.shape[2:])
         sym = symmetric.reshape(n)
@@ -318,9 +319,16 @@ def marn_supervision(
             jnp.tile(R_gt, (T, 1, 1)),
             jnp.tile(t_gt, (T, 1)),
         )
-        out["flow"] = supervision.flow_loss(
-            flat(records.marn["flow"]), flow_gt, valid, masks.reshape(T * n)
-        )
+        if lc.flow_multiscale:
+            pyramid = {int(k[len("flow") :]): flat(v) for k, v in records.marn.items()
+                       if k.startswith("flow") and k[len("flow") :].isdigit()}  # fmt: skip
+            out["flow"], _ = supervision.multiscale_flow_loss(
+                pyramid, flow_gt, valid, masks.reshape(T * n), model.marn.flownet().div_flow
+            )
+        else:
+            out["flow"] = supervision.flow_loss(
+                flat(records.marn["flow"]), flow_gt, valid, masks.reshape(T * n)
+            )
     return out
 
 

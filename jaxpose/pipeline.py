@@ -181,7 +181,8 @@ class StepRecord:
     R (N, 3, 3), t (N, 3): the pose it started from; K_crop (N, 3, 3); scale (N,) crop pixels
     per image pixel; rendered (N, S, S, 3) and real (N, S, S, 3) crops; depth (N, S, S) metres of
     the render (0 off the object); marn: MARN's outputs (dq (N, 4), dc_px (N, 2), dz (N,),
-    flow (N, S, S, 2) or zeros (N, 1, 1, 2), attention (N, S, S, n) or zeros (N, 1, 1, 1));
+    flow (N, S, S, 2) or zeros (N, 1, 1, 2), attention (N, S, S, n) or zeros (N, 1, 1, 1);
+    with `flow_pyramid`, also flowK (N, S / 2^K, S / 2^K, 2) for K = 2 .. 6);
     valid (N,) bool (new pose finite and in front, crop in view).
     """
 
@@ -267,12 +268,15 @@ def refine_step(
     obj_idx: jax.Array,
     train: bool = False,
     instance_mask: jax.Array | None = None,
+    flow_pyramid: bool = False,
 ) -> tuple[jax.Array, jax.Array, Any, StepRecord]:
     """One refinement iteration: crop, render, MARN, bounded update.
 
     images (B, H, W, 3) float32 [0, 1], K (B, 3, 3); R (B, D, 3, 3), t (B, D, 3) metres;
     obj_idx (B, D) int32; instance_mask (N,) bool, the instances that count in MARN's batch
-    statistics in training mode (None: all). Returns (R_new (B, D, 3, 3), t_new (B, D, 3), MARN
+    statistics in training mode (None: all); flow_pyramid: the record's `marn` also holds
+    FlowNetS's raw levels flow2 .. flow6 (the multi-scale L_flow's inputs, variants 2-4).
+    Returns (R_new (B, D, 3, 3), t_new (B, D, 3), MARN
     variables (with updated batch statistics in training mode), StepRecord over N = B * D
     instances).
     """
@@ -300,9 +304,21 @@ def refine_step(
         width=size,
         stop_gradient=p.stop_gradient_render,
     )
-    out, marn_variables = apply_module(
-        model.marn, marn_variables, image.rgb, real, train=train, mask=instance_mask
-    )
+    if flow_pyramid and model.cfg.model.variant >= 2:
+        # FlowNetS's sown levels, for the multi-scale L_flow
+        stats = ["batch_stats"] if train and "batch_stats" in marn_variables else []
+        out, state = model.marn.apply(
+            marn_variables, image.rgb, real, train=train, mask=instance_mask,
+            mutable=["intermediates", *stats],
+        )  # fmt: skip
+        sown = state["intermediates"]["flownet"]
+        out = {**out, **{k: v[0] for k, v in sown.items()}}
+        if stats:
+            marn_variables = {**marn_variables, "batch_stats": state["batch_stats"]}
+    else:
+        out, marn_variables = apply_module(
+            model.marn, marn_variables, image.rgb, real, train=train, mask=instance_mask
+        )
     R_new, t_new = bounded_update(
         R.reshape(n, 3, 3), t.reshape(n, 3), out, K_inst, model.cfg, scale
     )
@@ -335,12 +351,14 @@ def refine(
     iterations: int,
     train: bool = False,
     instance_mask: jax.Array | None = None,
+    flow_pyramid: bool = False,
 ) -> Refinement:
     """Refine D poses per image with MARN, `iterations` times: a `lax.scan` of `refine_step`.
 
     images (B, H, W, 3) float32 [0, 1] in the camera K (B, 3, 3); R0 (B, D, 3, 3), t0 (B, D, 3)
-    metres; obj_idx (B, D) int32; instance_mask (N,) bool as in `refine_step`. Returns a
-    Refinement whose per-instance arrays are flattened to N = B * D (row-major over (B, D)).
+    metres; obj_idx (B, D) int32; instance_mask (N,) bool and flow_pyramid as in `refine_step`.
+    Returns a Refinement whose per-instance arrays are flattened to N = B * D (row-major over
+    (B, D)).
     """
     p = model.cfg.pipeline
     b, d = obj_idx.shape
@@ -352,7 +370,7 @@ def refine(
         if p.stop_gradient_iterations:
             R, t = jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)
         R_new, t_new, variables, record = refine_step(
-            model, variables, objects, images, K, R, t, obj_idx, train, instance_mask
+            model, variables, objects, images, K, R, t, obj_idx, train, instance_mask, flow_pyramid
         )
         return (R_new, t_new, variables), (R_new, t_new, record)
 

@@ -75,13 +75,13 @@ def test_one_step_changes_parameters_and_reports_terms(step_setup):
 def test_flow_loss_trains_flownet_only(step_setup):
     """L_flow's gradient reaches FlowNetS (its prediction is the loss's argument; only the
     target's inputs are held fixed) and nothing else: the pose block and the embedding do not
-    make the first iteration's flow."""
+    make the first iteration's flow. Both forms: full-resolution EPE and multi-scale."""
     cfg, objects, batch, state, _ = step_setup
-    for multiscale in (False,):
-        c = override(cfg, **{"train.marn_gt_fraction": 1.0})
+    for multiscale in (False, True):
+        c = override(cfg, **{"train.marn_gt_fraction": 1.0, "loss.flow_multiscale": multiscale})
         model = PoseModel(cfg=c, num_classes=objects.num_classes)
 
-        def flow_term(marn_params, model=model):
+        def flow_term(marn_params, model=model, c=c):
             v = {**state.variables, "marn": {**state.variables["marn"], "params": marn_params}}
             _, (terms, _) = compute_losses(
                 model, v, objects, batch, jax.random.PRNGKey(3), lambdas_for_epoch(c, 0),
