@@ -370,7 +370,13 @@ def load_variables(directory: str | Path) -> tuple[Variables, dict[str, Any]]:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ConversionError(f"{info_path}: not valid JSON ({e})") from None
     try:
-        variables = ocp.StandardCheckpointer().restore(directory / "variables")
+        # onto this process's first device whatever the saving machine's were (a FlowNetS
+        # pre-trained on a GPU, grafted on a CPU): orbax otherwise asks for the saved devices
+        ckptr = ocp.StandardCheckpointer()
+        stored = ckptr.metadata(directory / "variables").item_metadata
+        here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        like = jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=here), stored)
+        variables = ckptr.restore(directory / "variables", like)
     except Exception as e:  # orbax / tensorstore raise many types; name the folder
         cause = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
         raise ConversionError(

@@ -313,6 +313,30 @@ def test_convert_output_folder_errors(tmp_path):
         convert.load_variables(out)
 
 
+def save_on_second_device(out: str) -> dict:
+    """Run in a 2-device process: variables placed on the second device, saved to `out`."""
+    import jax as jax_
+
+    w = jax_.device_put(jnp.arange(6.0).reshape(2, 3), jax_.devices()[1])
+    convert.save_variables(out, {"params": {"w": w}}, {"target": ["marn", "flownet"]})
+    return {"devices": [str(d) for d in w.devices()]}
+
+
+def test_load_variables_from_another_machines_devices(tmp_path):
+    """A folder saved where the arrays lived on a device this process lacks (a GPU-trained
+    FlowNetS read on a CPU; here the second of two CPU devices) loads onto this one."""
+    from conftest import run_on_two_devices
+
+    out = tmp_path / "elsewhere"
+    saved = run_on_two_devices("test_convert", "save_on_second_device", str(out))
+    assert saved["devices"] != [str(jax.devices()[0])]
+    variables, info = convert.load_variables(out)
+    np.testing.assert_array_equal(
+        np.asarray(variables["params"]["w"]), np.arange(6.0).reshape(2, 3)
+    )
+    assert info["target"] == ["marn", "flownet"]
+
+
 def test_graft_lists_the_mismatching_keys():
     model = {"marn": {"params": {"embedding": {"conv": {"kernel": jnp.zeros((3, 3, 3, 8))}}}}}
     wrong = {"params": {"conv": {"kernel": jnp.zeros((3, 3, 3, 16))}, "extra": {"b": jnp.zeros(2)}}}
