@@ -89,6 +89,13 @@ class PipelineConfig:
     dt_z_scale_m: float = 0.05  # MARN depth head output unit, metres (fixed crops)
     dz_log_scale: float = 0.1  # MARN depth head output unit, log depth ratio (zoom crops)
     max_dc_px: float = 64.0  # clamp of one update's centre shift, crop pixels
+    # how an iteration's new pose is made: "regress" (the paper: MARN's dq, dc, dz heads through
+    # `bounded_update`) or "flow" (beyond the paper: the rigid motion that best explains MARN's
+    # flow on the render's 3D points, `jaxpose.flow_pose`; variants 2-4), depth solved too
+    # unless `flow_pose_depth` is False
+    pose_update: str = "regress"
+    flow_pose_iterations: int = 8
+    flow_pose_depth: bool = True
     max_dt_z_m: float = 0.25
     min_t_z_m: float = 0.05  # poses are kept in front of the camera
 
@@ -179,6 +186,7 @@ _CHOICES = {
     "model.variant": (1, 2, 3, 4),
     "model.reorg": ("space_to_depth", "darknet"),
     "pipeline.crop_mode": ("fixed", "zoom"),
+    "pipeline.pose_update": ("regress", "flow"),
     "data.dataset": ("synthetic", "lm", "lmo", "ycbv"),
     "train.schedule": ("cosine", "constant"),
     "train.nan_policy": ("skip", "stop"),
@@ -301,6 +309,8 @@ def validate(cfg: Config) -> Config:
     p = cfg.pipeline
     if p.iterations < 0 or cfg.train.train_iterations < 0:
         raise ConfigError("pipeline.iterations and train.train_iterations must be >= 0")
+    if p.pose_update == "flow" and cfg.model.variant == 1:
+        raise ConfigError("pipeline.pose_update='flow' needs MARN's flow: model.variant 2, 3 or 4")
     if p.crop_size % 64:
         raise ConfigError(f"pipeline.crop_size must be a multiple of 64, got {p.crop_size}")
     if not 0.0 <= cfg.train.marn_gt_fraction <= 1.0:

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxpose import compile_options, crops, decode, geometry
+from jaxpose import compile_options, crops, decode, flow_pose, geometry
 from jaxpose.config import Config
 from jaxpose.decode import PPN_INPUT
 from jaxpose.fit import Observation, fit_pose
@@ -270,7 +270,8 @@ def refine_step(
     instance_mask: jax.Array | None = None,
     flow_pyramid: bool = False,
 ) -> tuple[jax.Array, jax.Array, Any, StepRecord]:
-    """One refinement iteration: crop, render, MARN, bounded update.
+    """One refinement iteration: crop, render, MARN, bounded update (or, with
+    `pipeline.pose_update="flow"`, the pose solved from MARN's flow: `jaxpose.flow_pose`).
 
     images (B, H, W, 3) float32 [0, 1], K (B, 3, 3); R (B, D, 3, 3), t (B, D, 3) metres;
     obj_idx (B, D) int32; instance_mask (N,) bool, the instances that count in MARN's batch
@@ -319,10 +320,23 @@ def refine_step(
         out, marn_variables = apply_module(
             model.marn, marn_variables, image.rgb, real, train=train, mask=instance_mask
         )
-    R_new, t_new = bounded_update(
-        R.reshape(n, 3, 3), t.reshape(n, 3), out, K_inst, model.cfg, scale
-    )
+    if p.pose_update == "flow":
+        R_new, t_new, solved = flow_pose.pose_from_flow(
+            image.depth,
+            K_crop,
+            R.reshape(n, 3, 3),
+            t.reshape(n, 3),
+            out["flow"],
+            iterations=p.flow_pose_iterations,
+            solve_depth=p.flow_pose_depth,
+        )
+    else:
+        R_new, t_new = bounded_update(
+            R.reshape(n, 3, 3), t.reshape(n, 3), out, K_inst, model.cfg, scale
+        )
+        solved = True
     R_new, t_new, ok = sanitize_pose(R_new, t_new, p.min_t_z_m)
+    ok = ok & solved
     zeros = {"attention": jnp.zeros((n, 1, 1, 1)), "flow": jnp.zeros((n, 1, 1, 2))}
     marn_out = {k: (zeros[k] if v is None else v.astype(jnp.float32)) for k, v in out.items()}
     record = StepRecord(
