@@ -91,7 +91,7 @@ def test_flow_loss_trains_flownet_only(step_setup):
 
         loss, grads = jax.jit(jax.value_and_grad(flow_term))(state.variables["marn"]["params"])
         assert np.isfinite(float(loss)) and float(loss) > 0
-        norms = {k: float(optax.global_norm(g)) for k, g in grads.items()}
+        norms = {k: float(optax.tree.norm(g)) for k, g in grads.items()}
         assert norms["flownet"] > 0, (multiscale, norms)
         assert norms["pose_block"] == 0 and norms["embedding"] == 0, (multiscale, norms)
 
