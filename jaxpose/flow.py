@@ -104,6 +104,17 @@ def pixel_grid(batch: int, height: int, width: int, dtype=jnp.float32) -> jnp.nd
     return jnp.broadcast_to(grid[None], (batch, height, width, 2))
 
 
+def backproject_depth(depth: jnp.ndarray, K: jnp.ndarray) -> jnp.ndarray:
+    """Camera-frame points (N, H, W, 3) metres of each pixel's centre at its depth: depth
+    (N, H, W) metres along the optical axis (0 off the object gives the camera origin), K
+    (N, 3, 3) the camera (or crop) intrinsics."""
+    n, h, w = depth.shape
+    uv = pixel_grid(n, h, w, depth.dtype)
+    pix = jnp.concatenate([uv, jnp.ones((n, h, w, 1), depth.dtype)], -1)
+    rays = jnp.einsum("nij,nhwj->nhwi", jnp.linalg.inv(K).astype(depth.dtype), pix)
+    return rays * depth[..., None]
+
+
 def warp(
     features: jnp.ndarray,
     flow: jnp.ndarray,

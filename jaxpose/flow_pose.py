@@ -39,16 +39,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxpose import geometry
-from jaxpose.flow import pixel_grid
-
-
-def _skew(v: Array) -> Array:
-    """(..., 3) -> (..., 3, 3) with skew(a) b = a x b."""
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    o = jnp.zeros_like(x)
-    return jnp.stack(
-        [jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1), jnp.stack([-y, x, o], -1)], -2
-    )
+from jaxpose.flow import backproject_depth, pixel_grid
 
 
 def pose_from_flow(
@@ -85,9 +76,7 @@ def pose_from_flow(
     flow = jnp.where(usable[..., None], flow, 0.0)
 
     uv = pixel_grid(n, h, w, f32)
-    ones = jnp.ones((n, h, w, 1), f32)
-    rays = jnp.einsum("nij,nhwj->nhwi", jnp.linalg.inv(K_crop), jnp.concatenate([uv, ones], -1))
-    Y = (rays * depth[..., None] - t[:, None, None, :]).reshape(n, -1, 3)  # X_p - t
+    Y = (backproject_depth(depth, K_crop) - t[:, None, None, :]).reshape(n, -1, 3)  # X_p - t
     target = (uv + flow).reshape(n, -1, 2)
     z_unit = jnp.maximum(t[:, 2], 1e-3)  # the translation step's unit (metres)
     eye6 = jnp.eye(6, dtype=f32)
@@ -102,7 +91,7 @@ def pose_from_flow(
         r = proj - target  # (N, P, 2)
         # d proj / d X = (K[:2] - proj K[2]) / z, (N, P, 2, 3)
         J_x = (K_crop[:, None, :2, :] - proj[..., None] * K_crop[:, None, 2:3, :]) / z[..., None]
-        J_rot = -jnp.einsum("npij,npjk->npik", J_x, _skew(Yr))  # left so(3) increment
+        J_rot = -jnp.einsum("npij,npjk->npik", J_x, geometry.skew(Yr))  # left so(3) increment
         J_tr = J_x * z_unit[:, None, None, None]
         J = jnp.concatenate([J_rot, J_tr], -1)  # (N, P, 2, 6)
         norm = geometry.safe_norm(r, axis=-1)

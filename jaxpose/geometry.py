@@ -186,6 +186,21 @@ def compose_rotations(R1: ArrayLike, R2: ArrayLike) -> Array:
     return R1 @ R2
 
 
+def skew(v: ArrayLike) -> Array:
+    """The cross-product matrix `(..., 3, 3)` of `v (..., 3)`: skew(a) @ b = a x b."""
+    v = _float(v)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    zero = jnp.zeros_like(x)
+    return jnp.stack(
+        [
+            jnp.stack([zero, -z, y], axis=-1),
+            jnp.stack([z, zero, -x], axis=-1),
+            jnp.stack([-y, x, zero], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
 def axis_angle_to_rotmat(rotvec: ArrayLike) -> Array:
     """Rotation matrix `(..., 3, 3)` of a rotation vector `(..., 3)` (axis * angle, radians).
 
@@ -199,16 +214,7 @@ def axis_angle_to_rotmat(rotvec: ArrayLike) -> Array:
     theta = jnp.sqrt(sq_safe)
     a = jnp.where(small, 1.0 - sq / 6.0, jnp.sin(theta) / theta)  # sin(t) / t
     b = jnp.where(small, 0.5 - sq / 24.0, (1.0 - jnp.cos(theta)) / sq_safe)  # (1-cos t) / t^2
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    zero = jnp.zeros_like(x)
-    Kx = jnp.stack(
-        [
-            jnp.stack([zero, -z, y], axis=-1),
-            jnp.stack([z, zero, -x], axis=-1),
-            jnp.stack([-y, x, zero], axis=-1),
-        ],
-        axis=-2,
-    )
+    Kx = skew(v)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=v.dtype), Kx.shape)
     return eye + a[..., None, None] * Kx + b[..., None, None] * (Kx @ Kx)
 

@@ -27,7 +27,7 @@ from jax import Array
 
 from jaxpose import geometry
 from jaxpose.data.targets import relative_pose_targets
-from jaxpose.flow import pixel_grid
+from jaxpose.flow import backproject_depth, pixel_grid
 
 # dq's unit in update_loss: quaternion components of a 45 deg rotation are ~0.38
 DQ_UNIT = 0.1
@@ -111,10 +111,8 @@ def true_flow(
     """
     n, h, w = depth.shape
     uv = pixel_grid(n, h, w)  # (N, H, W, 2)
-    ones = jnp.ones((n, h, w, 1), uv.dtype)
-    rays = jnp.einsum("nij,nhwj->nhwi", jnp.linalg.inv(K_crop), jnp.concatenate([uv, ones], -1))
     has_depth = depth > 0
-    x_cam = rays * depth[..., None]  # (N, H, W, 3) camera frame at the current pose
+    x_cam = backproject_depth(depth, K_crop)  # (N, H, W, 3) camera frame at the current pose
     x_obj = jnp.einsum("nji,nhwj->nhwi", R, x_cam - t[:, None, None, :])  # R^T (x - t)
     x_gt = jnp.einsum("nij,nhwj->nhwi", R_gt, x_obj) + t_gt[:, None, None, :]
     uv_gt, in_front = geometry.project_points(K_crop[:, None], x_gt)
