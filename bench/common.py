@@ -163,3 +163,48 @@ def learnability_setup(cfg: Any, args: Any) -> Learnability:
         steps_per_epoch=steps_per_epoch,
         meta=meta,
     )
+
+
+def pose_error_parts(R, t, R_g, t_g, points, symmetric) -> dict:
+    """Errors of poses against the ground truth, and their parts (what is and is not learned).
+
+    R (..., N, 3, 3), t (..., N, 3) m: the poses, leading axes (e.g. refinement stages)
+    broadcast against the ground truth R_g (N, 3, 3), t_g (N, 3) m; points (N, P, 3) m model
+    points, symmetric (N,) bool. Returns (..., N) arrays: "dist" ADD(-S) m (ADD-S for symmetric
+    objects), "lateral" m the image-plane error |t_xy / t_z - t_xy* / t_z*| t_z*, "depth" m
+    |t_z - t_z*| and "rot" deg. Pure, for use under jit.
+    """
+    import jax.numpy as jnp
+
+    from jaxpose import geometry, losses
+
+    lead = R.shape[:-2]  # (..., N): the ground truth broadcast explicitly to the poses' axes
+    R_g, t_g = jnp.broadcast_to(R_g, R.shape), jnp.broadcast_to(t_g, t.shape)
+    points = jnp.broadcast_to(points, lead + points.shape[-2:])
+    d_add = losses.add_distance(R, t, R_g, t_g, points)
+    d_adds = losses.adds_distance(R, t, R_g, t_g, points)
+    z, z_g = jnp.maximum(t[..., 2:], 1e-6), t_g[..., 2:]
+    return {
+        "dist": jnp.where(jnp.broadcast_to(symmetric, lead), d_adds, d_add),
+        "lateral": geometry.safe_norm(t[..., :2] / z - t_g[..., :2] / z_g) * z_g[..., 0],
+        "depth": jnp.abs(t[..., 2] - t_g[..., 2]),
+        "rot": geometry.rotation_error_deg(R, R_g),
+    }
+
+
+def summarize_errors(errors: dict, diameter: np.ndarray) -> dict:
+    """Per stage (index 0 = the input) of `pose_error_parts`'s (S, N) arrays over the valid
+    instances, diameter (N,) m: mean ADD(-S) (L_ref_m), its ratio to the input's, ADD(-S)
+    accuracy at 10 % of the diameter, the mean image-plane and depth errors in % of the
+    diameter and the mean rotation error in degrees."""
+    d = np.asarray(errors["dist"])
+    mean = d.mean(axis=1)
+    return {
+        "instances": int(d.shape[1]),
+        "L_ref_m": mean.tolist(),
+        "ratio": (mean[1:] / max(mean[0], 1e-12)).tolist(),
+        "add_s_acc": (100.0 * (d < 0.1 * diameter[None]).mean(axis=1)).tolist(),
+        "lateral_pct": (100.0 * (errors["lateral"] / diameter[None]).mean(axis=1)).tolist(),
+        "depth_pct": (100.0 * (errors["depth"] / diameter[None]).mean(axis=1)).tolist(),
+        "rot_deg": np.asarray(errors["rot"]).mean(axis=1).tolist(),
+    }

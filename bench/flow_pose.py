@@ -34,8 +34,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import add_learnability_args, learnability_setup  # noqa: E402
-from jaxpose import compile_options, geometry, losses  # noqa: E402
+from bench.common import (  # noqa: E402
+    add_learnability_args,
+    learnability_setup,
+    pose_error_parts,
+    summarize_errors,
+)
+from jaxpose import compile_options  # noqa: E402
 from jaxpose.checkpoints import graft_pretrained, init_key  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.flow_pose import pose_from_flow  # noqa: E402
@@ -47,8 +52,8 @@ NOISE_ROWS = ((0.0, 0.0), (0.3, 0.0), (0.5, 0.0), (0.0, 1.0), (0.0, 2.0), (0.0, 
 
 
 def run_fn(cfg, objects, model, flownet_vars, iterations, source, shrink, noise, solve_depth):
-    """jitted (batch, key) -> ADD(-S) (T + 1, N), valid (N,), diameter (N,), final image-plane,
-    depth (N,) m and rotation (N,) deg errors."""
+    """jitted (batch, key) -> `pose_error_parts` of each stage, (T + 1, N) arrays (stage 0
+    the perturbed input), valid (N,), diameter (N,)."""
     size = cfg.pipeline.crop_size
     flownet = model.marn.flownet()
 
@@ -65,11 +70,7 @@ def run_fn(cfg, objects, model, flownet_vars, iterations, source, shrink, noise,
         sym = objects.symmetric[idx]
         R_g, t_g = R.reshape(n, 3, 3), t.reshape(n, 3)
 
-        def add_s(R_x, t_x):
-            d_add = losses.add_distance(R_x, t_x, R_g, t_g, pts)
-            return jnp.where(sym, losses.adds_distance(R_x, t_x, R_g, t_g, pts), d_add)
-
-        dist = [add_s(R_c, t_c)]
+        stages = [(R_c, t_c)]
         for it in range(iterations):
             real, K_crop, _ = real_crops(
                 batch["image"], batch["K"], R_c.reshape(b, d, 3, 3), t_c.reshape(b, d, 3),
@@ -92,31 +93,22 @@ def run_fn(cfg, objects, model, flownet_vars, iterations, source, shrink, noise,
             R_c, t_c, _ = pose_from_flow(
                 image.depth, K_crop, R_c, t_c, flow, weight, solve_depth=solve_depth
             )
-            dist.append(add_s(R_c, t_c))
-        z = jnp.maximum(t_c[:, 2:], 1e-6)
-        lateral = geometry.safe_norm(t_c[:, :2] / z - t_g[:, :2] / t_g[:, 2:]) * t_g[:, 2]
-        depth_err = jnp.abs(t_c[:, 2] - t_g[:, 2])
-        rot = geometry.rotation_error_deg(R_c, R_g)
-        valid = batch["obj_valid"].reshape(n)
-        return jnp.stack(dist), valid, diameter.reshape(n), lateral, depth_err, rot
+            stages.append((R_c, t_c))
+        R_s, t_s = (jnp.stack(x) for x in zip(*stages, strict=True))  # (T + 1, N, ...)
+        errors = pose_error_parts(R_s, t_s, R_g, t_g, pts, sym)
+        return errors, batch["obj_valid"].reshape(n), diameter.reshape(n)
 
     return run
 
 
 def score(run, batches) -> dict:
+    """`summarize_errors` of every stage over the batches' valid instances."""
     outs = [jax.device_get(run(b, jax.random.PRNGKey(10_000 + k))) for k, b in enumerate(batches)]
     keep = np.concatenate([o[1] for o in outs])
-    dist = np.concatenate([o[0] for o in outs], axis=1)[:, keep]
-    diam, lat, dep, rot = (np.concatenate([o[i] for o in outs])[keep] for i in (2, 3, 4, 5))
-    mean = dist.mean(axis=1)
-    return {
-        "instances": int(keep.sum()),
-        "ratio": (mean[1:] / max(mean[0], 1e-12)).tolist(),
-        "add_s_acc": (100.0 * (dist < 0.1 * diam[None]).mean(axis=1)).tolist(),
-        "lateral_pct": float(100.0 * (lat / diam).mean()),
-        "depth_pct": float(100.0 * (dep / diam).mean()),
-        "rot_deg": float(rot.mean()),
+    errors = {
+        name: np.concatenate([o[0][name] for o in outs], axis=1)[:, keep] for name in outs[0][0]
     }
+    return summarize_errors(errors, np.concatenate([o[2] for o in outs])[keep])
 
 
 def main(argv=None) -> None:
@@ -156,7 +148,8 @@ def main(argv=None) -> None:
             print(f"{name:<24} {'solved' if solve_depth else 'kept':>6} "
                   f"{' '.join(f'{r:.3f}' for r in s['ratio']):>24} "
                   f"{s['add_s_acc'][0]:>6.1f}..{s['add_s_acc'][-1]:<6.1f}       "
-                  f"{s['lateral_pct']:>6.1f} {s['depth_pct']:>7.1f} {s['rot_deg']:>5.1f}"
+                  f"{s['lateral_pct'][-1]:>6.1f} {s['depth_pct'][-1]:>7.1f} "
+                  f"{s['rot_deg'][-1]:>5.1f}"
                   f"   ({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
     meta = setup.meta | {"iterations": args.iterations, "init_from": cfg.train.init_from}
     out.parent.mkdir(parents=True, exist_ok=True)

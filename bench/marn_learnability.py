@@ -34,8 +34,13 @@ import optax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import add_learnability_args, learnability_setup  # noqa: E402
-from jaxpose import compile_options, geometry, losses  # noqa: E402
+from bench.common import (  # noqa: E402
+    add_learnability_args,
+    learnability_setup,
+    pose_error_parts,
+    summarize_errors,
+)
+from jaxpose import compile_options  # noqa: E402
 from jaxpose.checkpoints import graft_pretrained, init_key, make_optimizer  # noqa: E402
 from jaxpose.config import load_config  # noqa: E402
 from jaxpose.objective import (  # noqa: E402
@@ -72,30 +77,18 @@ def score_fn(model: PoseModel, iterations: int):
         R_g, t_g = R.reshape(n, 3, 3), t.reshape(n, 3)
         R_it = jnp.moveaxis(ref.R_iters, 1, 0)  # (T + 1, N, 3, 3)
         t_it = jnp.moveaxis(ref.t_iters, 1, 0)  # (T + 1, N, 3)
-
-        def add_s(R_x, t_x):
-            d_add = losses.add_distance(R_x, t_x, R_g, t_g, pts)
-            d_adds = losses.adds_distance(R_x, t_x, R_g, t_g, pts)
-            return jnp.where(jnp.broadcast_to(sym, d_add.shape), d_adds, d_add)
-
-        dist = add_s(R_it, t_it)
+        errors = pose_error_parts(R_it, t_it, R_g, t_g, pts, sym)
         # the input with parts of its error removed: what a perfect refinement of only those
         # parts would score (the image-plane part: the true centre at the input's depth)
         R_in, t_in = R_it[0], t_it[0]
         t_lat = jnp.concatenate([t_g[:, :2] / t_g[:, 2:] * t_in[:, 2:], t_in[:, 2:]], -1)
         oracle = {
-            "lateral": add_s(R_in, t_lat),
-            "translation": add_s(R_in, t_g),
-            "lateral_rotation": add_s(R_g, t_lat),
+            "lateral": (R_in, t_lat),
+            "translation": (R_in, t_g),
+            "lateral_rotation": (R_g, t_lat),
         }
-        z, z_g = jnp.maximum(t_it[..., 2:], 1e-6), t_g[None, :, 2:]
-        errors = {
-            "dist": dist,
-            "lateral": geometry.safe_norm(t_it[..., :2] / z - t_g[None, :, :2] / z_g) * z_g[..., 0],
-            "depth": jnp.abs(t_it[..., 2] - t_g[None, :, 2]),
-            "rot": geometry.rotation_error_deg(R_it, R_g[None]),
-        }
-        errors |= {f"oracle_{k}": v[None] for k, v in oracle.items()}  # (1, N)
+        for k, (R_o, t_o) in oracle.items():  # (1, N)
+            errors[f"oracle_{k}"] = pose_error_parts(R_o, t_o, R_g, t_g, pts, sym)["dist"][None]
         valid = batch["obj_valid"].reshape(n) & ref.valid
         return errors, valid, diameter.reshape(n)
 
@@ -113,22 +106,12 @@ def score(run, marn_vars, objects, batches) -> dict:
         parts.append(e), valids.append(v), diams.append(diam)
     keep = np.concatenate(valids)
     e = {name: np.concatenate([p[name] for p in parts], axis=1)[:, keep] for name in parts[0]}
-    diam = np.concatenate(diams)[keep]
-    d = e["dist"]
-    mean = d.mean(axis=1)
-    oracle = {k[len("oracle_") :]: float(v.mean() / max(mean[0], 1e-12))
-              for k, v in e.items() if k.startswith("oracle_")}  # fmt: skip
-    return {
-        "instances": int(d.shape[1]),
-        "L_ref_m": mean.tolist(),  # per stage, index 0 = the perturbed input
-        "ratio": (mean[1:] / max(mean[0], 1e-12)).tolist(),
-        "add_s_acc": (100.0 * (d < 0.1 * diam[None]).mean(axis=1)).tolist(),
-        "lateral_pct": (100.0 * (e["lateral"] / diam[None]).mean(axis=1)).tolist(),
-        "depth_pct": (100.0 * (e["depth"] / diam[None]).mean(axis=1)).tolist(),
-        "rot_deg": e["rot"].mean(axis=1).tolist(),
-        # the ratio a refinement that removed only those parts of the input's error would get
-        "oracle_ratio": oracle,
-    }
+    out = summarize_errors(e, np.concatenate(diams)[keep])
+    l_in = max(out["L_ref_m"][0], 1e-12)
+    # the ratio a refinement that removed only those parts of the input's error would get
+    out["oracle_ratio"] = {k[len("oracle_") :]: float(v.mean() / l_in)
+                           for k, v in e.items() if k.startswith("oracle_")}  # fmt: skip
+    return out
 
 
 def main(argv=None) -> None:

@@ -1,0 +1,50 @@
+"""bench/common.py's scoring of refined poses (shared by bench/marn_learnability.py and
+bench/flow_pose.py) against a float64 numpy computation of the same errors."""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from bench.common import pose_error_parts, summarize_errors
+
+RNG = np.random.default_rng(3)
+
+
+def _numpy_parts(R, t, R_g, t_g, pts, sym):
+    """ADD(-S), image-plane, depth and rotation errors of one pose, float64, by brute force."""
+    x, x_g = pts @ R.T + t, pts @ R_g.T + t_g
+    if sym:
+        dist = np.linalg.norm(x[:, None] - x_g[None], axis=-1).min(axis=0).mean()
+    else:
+        dist = np.linalg.norm(x - x_g, axis=-1).mean()
+    lateral = np.linalg.norm(t[:2] / t[2] - t_g[:2] / t_g[2]) * t_g[2]
+    angle = np.degrees(np.arccos(np.clip((np.trace(R @ R_g.T) - 1) / 2, -1, 1)))
+    return dist, lateral, abs(t[2] - t_g[2]), angle
+
+
+def test_error_parts_and_summary_match_numpy():
+    n, p, stages = 5, 40, 3
+    pts = RNG.normal(scale=0.05, size=(n, p, 3))
+    sym = np.array([False, True, False, True, False])
+    R_g = Rotation.random(n, random_state=1).as_matrix()
+    t_g = np.column_stack([RNG.uniform(-0.1, 0.1, (n, 2)), RNG.uniform(0.5, 1.0, n)])
+    R = np.stack([Rotation.from_rotvec(RNG.normal(scale=0.3, size=(n, 3))).as_matrix() @ R_g
+                  for _ in range(stages)])  # fmt: skip
+    t = t_g[None] + RNG.normal(scale=0.03, size=(stages, n, 3))
+    got = pose_error_parts(*(np.float32(a) for a in (R, t, R_g, t_g, pts)), sym)
+    want = np.array([[_numpy_parts(R[s, i], t[s, i], R_g[i], t_g[i], pts[i], sym[i])
+                      for i in range(n)] for s in range(stages)])  # fmt: skip
+    for k, name in enumerate(("dist", "lateral", "depth", "rot")):
+        assert got[name].shape == (stages, n)
+        atol = 2e-2 if name == "rot" else 2e-6  # degrees; metres
+        np.testing.assert_allclose(np.asarray(got[name]), want[..., k], rtol=1e-4, atol=atol)
+
+    diam = np.full(n, 0.2)
+    s = summarize_errors({k: np.asarray(v) for k, v in got.items()}, diam)
+    dist = want[..., 0]
+    assert s["instances"] == n
+    np.testing.assert_allclose(s["L_ref_m"], dist.mean(1), rtol=1e-5)
+    np.testing.assert_allclose(s["ratio"], dist.mean(1)[1:] / dist.mean(1)[0], rtol=1e-5)
+    np.testing.assert_allclose(s["add_s_acc"], 100 * (dist < 0.02).mean(1))
+    np.testing.assert_allclose(s["lateral_pct"], 100 * want[..., 1].mean(1) / 0.2, rtol=1e-4)
+    np.testing.assert_allclose(s["depth_pct"], 100 * want[..., 2].mean(1) / 0.2, rtol=1e-4)
+    np.testing.assert_allclose(s["rot_deg"], want[..., 3].mean(1), atol=2e-2)
