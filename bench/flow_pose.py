@@ -17,7 +17,8 @@ Each row with depth solved and, with `--no-depth` rows too, with t_z kept.
         [--net] [section.field=value ...]
 
 Prints the ratio L_ref / L_ref_input per iteration, ADD(-S) at 10 % of the diameter, and the
-final image-plane / depth errors (% of the diameter) and rotation error (deg); writes JSON.
+final image-plane / depth errors (% of the diameter) and rotation error (deg); writes JSON
+with every iteration's (`bench.common.summarize_errors`, index 0 the perturbed input).
 """
 
 from __future__ import annotations
