@@ -181,11 +181,9 @@ def pose_error_parts(R, t, R_g, t_g, points, symmetric) -> dict:
     lead = R.shape[:-2]  # (..., N): the ground truth broadcast explicitly to the poses' axes
     R_g, t_g = jnp.broadcast_to(R_g, R.shape), jnp.broadcast_to(t_g, t.shape)
     points = jnp.broadcast_to(points, lead + points.shape[-2:])
-    d_add = losses.add_distance(R, t, R_g, t_g, points)
-    d_adds = losses.adds_distance(R, t, R_g, t_g, points)
     z, z_g = jnp.maximum(t[..., 2:], 1e-6), t_g[..., 2:]
     return {
-        "dist": jnp.where(jnp.broadcast_to(symmetric, lead), d_adds, d_add),
+        "dist": losses.add_s_distance(R, t, R_g, t_g, points, symmetric),
         "lateral": geometry.safe_norm(t[..., :2] / z - t_g[..., :2] / z_g) * z_g[..., 0],
         "depth": jnp.abs(t[..., 2] - t_g[..., 2]),
         "rot": geometry.rotation_error_deg(R, R_g),

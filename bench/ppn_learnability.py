@@ -93,10 +93,8 @@ def score_fn(model: PoseModel):
         sym = objects.symmetric[obj_idx]
         diam = objects.meshes.diameter[obj_idx]
 
-        def add_s(R, t):  # (B, O) ADD or ADD-S of poses R (B, O, 3, 3), t (B, O, 3)
-            d_add = losses.add_distance(R, t, R_gt, t_gt, pts)
-            d_adds = losses.adds_distance(R, t, R_gt, t_gt, pts)
-            return jnp.where(sym, d_adds, d_add) < 0.1 * diam
+        def add_s(R, t):  # (B, O) ADD(-S) correct, poses R (B, O, 3, 3), t (B, O, 3)
+            return losses.add_s_distance(R, t, R_gt, t_gt, pts, sym) < 0.1 * diam
 
         cell_ok = add_s(R_c, t_c)
         # the estimator's detections: the nearest of the instance's class within one cell

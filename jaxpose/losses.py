@@ -24,6 +24,7 @@ from jaxpose.geometry import safe_norm, transform_points
 
 __all__ = [
     "add_distance",
+    "add_s_distance",
     "adds_distance",
     "conf_loss",
     "orth_loss",
@@ -208,10 +209,26 @@ def pose_loss_auto(
             return pose_loss(R_pr, t_pr, R_gt, t_gt, points, mask, point_mask)
         if sym.all():
             return pose_loss_sym(R_pr, t_pr, R_gt, t_gt, points, mask, point_mask, chunk_size)
+    d = add_s_distance(R_pr, t_pr, R_gt, t_gt, points, symmetric, point_mask, chunk_size)
+    return _masked_mean(d, mask)
+
+
+def add_s_distance(
+    R_pr: ArrayLike,
+    t_pr: ArrayLike,
+    R_gt: ArrayLike,
+    t_gt: ArrayLike,
+    points: ArrayLike,
+    symmetric: ArrayLike,
+    point_mask: ArrayLike | None = None,
+    chunk_size: int | None = DEFAULT_CHUNK,
+) -> Array:
+    """Per-instance ADD(-S) `(...)`, metres: `add_distance` for asymmetric and `adds_distance`
+    for symmetric instances (symmetric `(...)` bool; both forms computed, then selected)."""
     d_add = add_distance(R_pr, t_pr, R_gt, t_gt, points, point_mask)
     d_adds = adds_distance(R_pr, t_pr, R_gt, t_gt, points, point_mask, chunk_size)
     sym = jnp.broadcast_to(jnp.asarray(symmetric, bool), d_add.shape)
-    return _masked_mean(jnp.where(sym, d_adds, d_add), mask)
+    return jnp.where(sym, d_adds, d_add)
 
 
 def pose_loss_disentangled(
