@@ -9,6 +9,12 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# XLA's backend (LLVM) at optimisation level 0, here and in the tests' subprocesses (they inherit
+# the environment): the tests' programs are small and run once or a few times, so compiling them
+# is most of the suite's time, and level 0 compiles about 1.5x faster. The HLO passes (fusion,
+# layout, jaxpose's CPU compiler options) are those of a user's run; only the machine code is
+# less tuned. JAX_DISABLE_MOST_OPTIMIZATIONS=0 runs the suite fully optimised.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402
 
@@ -254,12 +260,17 @@ def all_finite(tree) -> bool:
 
 def pytest_configure(config):
     """Share compiled programs between this process and the training subprocesses of the tests
-    (kill / resume runs compile the same step): JAX's persistent compilation cache."""
+    (kill / resume runs compile the same step): JAX's persistent compilation cache, in a folder
+    per pytest-xdist worker under $JAXPOSE_TEST_JAX_CACHE (default: the temp dir's
+    jaxpose-test-jax-cache). JAX writes an entry in place, so workers sharing one folder could
+    read each other's half-written entries."""
     import tempfile
 
-    cache = os.environ.setdefault(
-        "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "jaxpose-test-jax-cache")
+    base = os.environ.get(
+        "JAXPOSE_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "jaxpose-test-jax-cache")
     )
+    cache = os.path.join(base, os.environ.get("PYTEST_XDIST_WORKER", "main"))
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = cache  # the subprocesses' too
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
