@@ -81,7 +81,13 @@ class PipelineConfig:
     nms_iou: float = 0.3
     max_detections: int = 4
     stop_gradient_render: bool = False  # DeepIM-style: no gradient through the render
-    stop_gradient_iterations: bool = False  # cut the gradient between refinement iterations
+    # cut the gradient between refinement iterations (each starts from the last one's pose as a
+    # constant; the first keeps the gradient into the initial pose): from random weights with
+    # train.train_iterations=2, the gradient of the second iteration's L_ref through its start
+    # pose drives MARN's rotation off (bench/NOTES.md, 2026-12-23)
+    stop_gradient_iterations: bool = False
+    # no gradient through where the real crop is cut (its window and K_crop follow the pose)
+    stop_gradient_crop: bool = False
     # the refinement scan unrolled into straight-line code: inside XLA CPU's while loop the
     # convolutions' gradients keep layouts that run 5-11x slower (bench/NOTES.md, issue 18)
     unroll_iterations: bool = True

@@ -10,7 +10,7 @@ MARN's centre shift is then in crop pixels (divided by the crop's scale for the 
 its depth output a log depth ratio, the units the network sees. `refine` scans `refine_step`;
 the number of iterations is static; gradients flow through every iteration, the render, the
 crop position and the initial pose back into PPN unless `pipeline.stop_gradient_render` /
-`stop_gradient_iterations` cut them.
+`stop_gradient_crop` / `stop_gradient_iterations` cut them.
 
 Variables are one pytree `{"ppn": {"params", "batch_stats"}, "marn": {...}}`. Every function
 here is pure and jit-safe; under jit nothing raises: invalid poses (non-finite, behind the
@@ -285,8 +285,11 @@ def refine_step(
     b, d = obj_idx.shape
     n, size = b * d, p.crop_size
     meshes = objects.meshes
+    R_c, t_c = (
+        (jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)) if p.stop_gradient_crop else (R, t)
+    )
     real, K_crop, in_view = real_crops(
-        images, K, R, t, meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx], model.cfg
+        images, K, R_c, t_c, meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx], model.cfg
     )
     # non-finite image pixels (a damaged frame) would turn MARN's outputs and attention maps
     # into NaN: they enter as 0 and the instance is marked invalid
@@ -381,12 +384,17 @@ def refine(
 
     def step(carry, _):
         R, t, variables = carry  # R (B, D, 3, 3), t (B, D, 3)
-        if p.stop_gradient_iterations:
-            R, t = jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)
         R_new, t_new, variables, record = refine_step(
             model, variables, objects, images, K, R, t, obj_idx, train, instance_mask, flow_pyramid
         )
-        return (R_new, t_new, variables), (R_new, t_new, record)
+        # the next iteration starts from this one's pose as a constant; the first keeps the
+        # gradient into R0, t0 (PPN's poses)
+        R_next, t_next = (
+            (jax.lax.stop_gradient(R_new), jax.lax.stop_gradient(t_new))
+            if p.stop_gradient_iterations
+            else (R_new, t_new)
+        )
+        return (R_next, t_next, variables), (R_new, t_new, record)
 
     # unrolled: straight-line code without a while loop (unroll > length: JAX keeps the loop
     # for unroll=True at length 1)

@@ -248,6 +248,46 @@ def test_unrolled_refinement_equals_the_scan_loop_in_values_and_gradients(setup)
         assert err <= tol * np.linalg.norm(np.asarray(grad_want)), (iterations, grad, grad_want)
 
 
+def test_stop_gradient_switches_cut_only_their_path(setup):
+    """`pipeline.stop_gradient_iterations` cuts the gradient from the second iteration's pose
+    back to the start pose and leaves the first iteration's; `pipeline.stop_gradient_crop`
+    makes the real crop a constant of the pose and leaves the render's gradient (MARN's
+    variant 1, the cheapest to compile: the switches act before MARN)."""
+    cfg, ds, objects, model, variables, images = setup
+    sample = ds[0]
+    images_f = jnp.asarray(images[:1], jnp.float32) / 255.0
+    K = jnp.asarray(sample.K)[None]
+    obj_idx = jnp.asarray([[ds.obj_index(int(sample.instances.obj_id[0]))]], jnp.int32)
+    R0 = jnp.asarray(sample.instances.R[:1])[None]
+    t0 = (jnp.asarray(sample.instances.t[:1]) + jnp.array([[0.01, -0.008, 0.03]]))[None]
+    cfg = override(cfg, **{"model.variant": 1})
+    marn = _randomised_marn(PoseModel(cfg=cfg, num_classes=model.num_classes).init(
+        jax.random.key(0, impl="rbg")))["marn"]  # fmt: skip
+
+    def grads(**switches):
+        """|d/d t0| of the sums of t after iterations 1 and 2, real and rendered crop 1."""
+        m = PoseModel(cfg=override(cfg, **switches), num_classes=model.num_classes)
+
+        def sums(t):
+            ref = refine(m, marn, objects, images_f, K, R0, t, obj_idx, 2)
+            rec = ref.records
+            return jnp.stack([jnp.sum(ref.t_iters[:, 1]), jnp.sum(ref.t_iters[:, 2]),
+                              jnp.sum(rec.real[0]), jnp.sum(rec.rendered[0])])  # fmt: skip
+
+        jac = jax.jit(jax.jacrev(sums))(t0)  # (4, 1, 1, 3)
+        return np.linalg.norm(np.asarray(jac).reshape(4, -1), axis=1)
+
+    full = grads()
+    assert np.all(full > 0)
+    iters = grads(**{"pipeline.stop_gradient_iterations": True})
+    np.testing.assert_allclose(iters[[0, 2, 3]], full[[0, 2, 3]], rtol=1e-5)
+    assert iters[1] == 0.0
+    crop = grads(**{"pipeline.stop_gradient_crop": True})
+    # the render still follows the pose (K_crop, from the window, is now a constant too, so
+    # its gradient is not the full one's)
+    assert crop[0] > 0 and crop[2] == 0.0 and crop[3] > 0
+
+
 def test_render_at_ground_truth_overlays_the_real_crop(setup):
     """The geometry MARN learns from, on the synthetic set's own annotations: for instances at
     least 95 % visible, the render at the ground-truth pose through `real_crops`' K_crop covers
