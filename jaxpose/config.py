@@ -83,8 +83,8 @@ class PipelineConfig:
     stop_gradient_render: bool = False  # DeepIM-style: no gradient through the render
     # cut the gradient between refinement iterations (each starts from the last one's pose as a
     # constant; the first keeps the gradient into the initial pose): from random weights with
-    # train.train_iterations=2, the gradient of the second iteration's L_ref through its start
-    # pose drives MARN's rotation off (bench/NOTES.md, 2026-12-23)
+    # train.train_iterations=2, the gradient of the second iteration's losses through the render
+    # and crop that its start pose sets drives MARN's rotation off (bench/NOTES.md, 2026-12-23)
     stop_gradient_iterations: bool = False
     # no gradient through where the real crop is cut (its window and K_crop follow the pose)
     stop_gradient_crop: bool = False
