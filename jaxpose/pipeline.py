@@ -285,9 +285,7 @@ def refine_step(
     b, d = obj_idx.shape
     n, size = b * d, p.crop_size
     meshes = objects.meshes
-    R_c, t_c = (
-        (jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)) if p.stop_gradient_crop else (R, t)
-    )
+    R_c, t_c = jax.lax.stop_gradient((R, t)) if p.stop_gradient_crop else (R, t)
     real, K_crop, in_view = real_crops(
         images, K, R_c, t_c, meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx], model.cfg
     )
@@ -389,11 +387,8 @@ def refine(
         )
         # the next iteration starts from this one's pose as a constant; the first keeps the
         # gradient into R0, t0 (PPN's poses)
-        R_next, t_next = (
-            (jax.lax.stop_gradient(R_new), jax.lax.stop_gradient(t_new))
-            if p.stop_gradient_iterations
-            else (R_new, t_new)
-        )
+        pose = (R_new, t_new)
+        R_next, t_next = jax.lax.stop_gradient(pose) if p.stop_gradient_iterations else pose
         return (R_next, t_next, variables), (R_new, t_new, record)
 
     # unrolled: straight-line code without a while loop (unroll > length: JAX keeps the loop

@@ -251,7 +251,7 @@ def test_unrolled_refinement_equals_the_scan_loop_in_values_and_gradients(setup)
 def test_stop_gradient_switches_cut_only_their_path(setup):
     """`pipeline.stop_gradient_iterations` cuts the gradient from the second iteration's pose
     back to the start pose and leaves the first iteration's; `pipeline.stop_gradient_crop`
-    makes the real crop a constant of the pose and leaves the render's gradient (MARN's
+    makes the real crop a constant of the pose and the render keeps a gradient (MARN's
     variant 1, the cheapest to compile: the switches act before MARN)."""
     cfg, ds, objects, model, variables, images = setup
     sample = ds[0]
