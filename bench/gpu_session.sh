@@ -143,19 +143,27 @@ flow)
   tar czf "$OUT/flow.tgz" -C "$OUT" flow && rm -r "$OUT/flow"
   ;;
 regress)
-  # bench/update_regression.py variants side by side on one set of cut tuples (cut once, here);
+  # bench/update_regression.py variants side by side on one set of cut tuples (cut once, here),
+  # or, with REGRESS_OWN=1, each variant on tuples it cuts itself (--epochs REGRESS_EPOCHS, its
+  # own perturbations and overrides; the dataset of REGRESS_DATA's overrides generated first);
   # REGRESS_VARIANTS="name args...;name args..." (update_regression options and overrides)
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   mkdir -p "$OUT/regress"
   tuples=/tmp/jaxpose-tuples.npz
-  timeout 200 $py bench/update_regression.py --seconds 0 --epochs ${REGRESS_EPOCHS:-6} --tuples $tuples \
-    --out "$OUT/regress/cut.json" 2>&1 | grep "tuples in"
+  if [ "${REGRESS_OWN:-0}" = 1 ]; then
+    [ -n "${REGRESS_DATA:-}" ] && generate_tiny $REGRESS_DATA
+    cut=(--epochs ${REGRESS_EPOCHS:-6})
+  else
+    timeout 200 $py bench/update_regression.py --seconds 0 --epochs ${REGRESS_EPOCHS:-6} \
+      --tuples $tuples --out "$OUT/regress/cut.json" 2>&1 | grep "tuples in"
+    cut=(--tuples $tuples)
+  fi
   IFS=';' read -ra variants <<< "${REGRESS_VARIANTS:?name args;name args;...}"
   for v in "${variants[@]}"; do
     set -- $v; name=$1; shift
-    timeout $((${REGRESS_SECONDS:-300} + 120)) $py bench/update_regression.py --tuples $tuples \
-      --seconds ${REGRESS_SECONDS:-300} --out "$OUT/regress/$name.json" "$@" \
-      > "$OUT/regress/$name.log" 2>&1 &
+    timeout $((${REGRESS_SECONDS:-300} + ${REGRESS_CUT_SECONDS:-120})) $py \
+      bench/update_regression.py "${cut[@]}" --seconds ${REGRESS_SECONDS:-300} \
+      --out "$OUT/regress/$name.json" "$@" > "$OUT/regress/$name.log" 2>&1 &
   done
   wait
   for v in "${variants[@]}"; do set -- $v; echo "$1: $(tail -2 "$OUT/regress/$1.log" | head -1)"; done

@@ -10,18 +10,24 @@ tuples. It is not the training objective (no L_ref, no flow, a fixed set of pert
 so it says whether and how fast the update can be learned, not whether `train.py` learns it.
 
     python bench/update_regression.py --net marn --lr 3e-4 --rot-weight 0 --seconds 600
-        [--net cnn] [--trans-only] [--batch 16] [--epochs 6] [--flow-weight 1]
+        [--net cnn] [--trans-only] [--only rot|depth|plane] [--plane-scale 0.3]
+        [--depth-weight 10] [--batch 16] [--epochs 6] [--flow-weight 1]
         [--tuples cut.npz] [section.field=value ...]
 
 `--net cnn` is a plain 5-layer CNN on the stacked crops (an independent reference net);
 `--rot-weight` weights the rotation term of L_update (`loss.update_rot_weight`); `--trans-only`
-perturbs translation only; `--flow-weight` adds L_flow (FlowNetS against the true render -> real
-flow, cut with the tuples) to the objective; `--tuples` keeps the cut tuples in a .npz file
-(read when it exists, so variants of the net train on the same tuples without cutting again;
-the file does not record the config it was cut with). Prints, per `--eval-every` steps, L_update
-of the net over that of the identity update (1.0: nothing learned), the centre-shift error over
-the target's size and FlowNetS's end-point error over that of zero flow, for training tuples
-and validation tuples, and writes JSON.
+perturbs translation only; `--only rot|depth|plane` perturbs one factor of the error alone
+(rotation, depth along the ray, or the image plane across it) at the paper's magnitudes;
+`--plane-scale` scales the image-plane part of the paper's perturbations (the residual that a
+first iteration leaves) and `--depth-weight` weights L_update's depth term;
+`--flow-weight` adds L_flow (FlowNetS against the true render -> real flow, cut with the
+tuples) to the objective; `--tuples` keeps the cut tuples in a .npz file (read when it exists,
+so variants of the net train on the same tuples without cutting again; the file does not
+record the config it was cut with). Prints, per `--eval-every` steps, L_update of the net over
+that of the identity update (1.0: nothing learned), the centre-shift error over the target's
+size, FlowNetS's end-point error over that of zero flow, and per component the depth error
+over the ideal depth update's size and the rotation error over the ideal rotation's angle
+(asymmetric objects), for training tuples and validation tuples, and writes JSON.
 """
 
 from __future__ import annotations
@@ -43,6 +49,8 @@ from jaxpose.config import load_config, to_dict
 from jaxpose.data.bop import hold_out_scenes
 from jaxpose.data.datasets import build_datasets, make_augment
 from jaxpose.data.loader import Loader
+from jaxpose.data.targets import perturb_pose
+from jaxpose.geometry import quat_to_rotmat, rotation_error_deg
 from jaxpose.models.common import apply_module
 from jaxpose.objective import device_batch, rendered_true_flow, training_perturbation
 from jaxpose.objects import ObjectSet
@@ -72,6 +80,44 @@ class PlainCNN(nn.Module):
         )
 
 
+def single_factor_perturbation(key, R, t, diameter_m, cfg, factor: str):
+    """A perturbation of one factor only, at the paper's magnitudes: "rot" rotates by an angle
+    uniform in `train.perturb_rot_deg_*` about a random axis; "depth" moves the object along the
+    ray through its centre, "plane" across it, by a length uniform in 0 .. perturb_trans_frac_max
+    diameters. R (..., 3, 3), t (..., 3) -> (R0, t0)."""
+    c = cfg.train
+    mode = (1.0, 0.0, 0.0) if factor == "rot" else (0.0, 1.0, 0.0)
+    R0, t0 = perturb_pose(
+        key,
+        R,
+        t,
+        diameter_m,
+        rot_range_deg=(c.perturb_rot_deg_min, c.perturb_rot_deg_max),
+        trans_range_frac=(0.0, c.perturb_trans_frac_max),
+        mode_probs=mode,
+    )
+    if factor == "rot":
+        return R0, t
+    ray = t / jnp.linalg.norm(t, axis=-1, keepdims=True)
+    d = t0 - t
+    along = jnp.sum(d * ray, axis=-1, keepdims=True)
+    if factor == "depth":  # the full length along the ray, its sign from the draw
+        step = jnp.where(along < 0, -1.0, 1.0) * jnp.linalg.norm(d, axis=-1, keepdims=True) * ray
+    else:
+        across = d - along * ray
+        n = jnp.linalg.norm(across, axis=-1, keepdims=True)
+        step = across / jnp.maximum(n, 1e-9) * jnp.linalg.norm(d, axis=-1, keepdims=True)
+    return R, t + step
+
+
+def scale_image_plane(t, t0, scale: float):
+    """t0 with the part of t0 - t across the ray through t scaled by `scale` and the part along
+    it (the depth change) kept. t, t0 (..., 3) -> (..., 3)."""
+    ray = t / jnp.linalg.norm(t, axis=-1, keepdims=True)
+    along = jnp.sum((t0 - t) * ray, axis=-1, keepdims=True) * ray
+    return t + along + scale * (t0 - t - along)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/tiny")
@@ -79,6 +125,24 @@ def main(argv=None) -> None:
     ap.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (constant)")
     ap.add_argument("--rot-weight", type=float, default=1.0)
     ap.add_argument("--trans-only", action="store_true")
+    ap.add_argument(
+        "--only",
+        choices=("rot", "depth", "plane"),
+        default=None,
+        help="one factor of the error: rotation only (train.perturb_rot_deg_*), depth only "
+        "(along the ray through the centre) or image plane only (across it), each with the "
+        "paper's magnitudes",
+    )
+    ap.add_argument(
+        "--plane-scale",
+        type=float,
+        default=1.0,
+        help="scale of the perturbation's image-plane part (across the ray), e.g. the residual "
+        "that a first iteration leaves",
+    )
+    ap.add_argument(
+        "--depth-weight", type=float, default=1.0, help="weight of L_update's depth term"
+    )
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--epochs", type=int, default=6, help="passes over the training split")
     ap.add_argument("--steps", type=int, default=100_000)
@@ -105,7 +169,12 @@ def main(argv=None) -> None:
     def cut(batch, key):
         obj_idx, R, t = batch["obj_idx"], batch["R"], batch["t"]
         n = obj_idx.size
-        R0, t0 = training_perturbation(key, R, t, meshes.diameter[obj_idx], cfg)
+        if a.only is None:
+            R0, t0 = training_perturbation(key, R, t, meshes.diameter[obj_idx], cfg)
+            if a.plane_scale != 1.0:
+                t0 = scale_image_plane(t, t0, a.plane_scale)
+        else:
+            R0, t0 = single_factor_perturbation(key, R, t, meshes.diameter[obj_idx], cfg, a.only)
         real, K_crop, ok = real_crops(
             batch["image"],
             batch["K"],
@@ -146,6 +215,9 @@ def main(argv=None) -> None:
                 )
                 k += 1
                 parts.append({"render": rgb, "real": real, "sym": sym, **tgt, "valid": valid})
+        if not a.flow_weight:  # a third of a tuple's memory, unused without L_flow
+            for q in parts:
+                q.pop("flow"), q.pop("flow_valid")
         flat = {key: np.concatenate([q[key] for q in parts]) for key in parts[0]}
         keep = flat.pop("valid")
         return {key: v[keep] for key, v in flat.items()}
@@ -181,6 +253,8 @@ def main(argv=None) -> None:
     optimizer = optax.adam(a.lr)
     opt_state = optimizer.init(variables["params"])
 
+    max_dz = MAX_DZ_LOG if zoom else p.max_dt_z_m
+
     def loss(out, d, rot_weight, flow_weight=0.0):
         flow = 0.0
         if flow_weight:
@@ -188,16 +262,25 @@ def main(argv=None) -> None:
             flow = flow_weight * supervision.flow_loss(
                 out["flow"], d["flow"], d["flow_valid"], ones
             )
-        return flow + supervision.update_loss(
-            out,
-            {"dq": d["dq"], "dc_px": d["dc_px"], "dz": d["dz"]},
-            d["sym"],
-            jnp.ones(d["sym"].shape, bool),
-            dc_unit_px=p.dc_scale_px,
-            dz_unit=model.marn.dz_scale,
-            max_dc_px=p.max_dc_px,
-            max_dz=MAX_DZ_LOG if zoom else p.max_dt_z_m,
-            rot_weight=rot_weight,
+        depth = 0.0
+        if a.depth_weight != 1.0:  # L_update's depth term has weight 1; add the difference
+            dz_t = jnp.clip(d["dz"], -max_dz, max_dz)
+            err = jnp.abs(out["dz"] - dz_t) / model.marn.dz_scale
+            depth = (a.depth_weight - 1.0) * jnp.mean(jnp.where(err < 1, 0.5 * err**2, err - 0.5))
+        return (
+            flow
+            + depth
+            + supervision.update_loss(
+                out,
+                {"dq": d["dq"], "dc_px": d["dc_px"], "dz": d["dz"]},
+                d["sym"],
+                jnp.ones(d["sym"].shape, bool),
+                dc_unit_px=p.dc_scale_px,
+                dz_unit=model.marn.dz_scale,
+                max_dc_px=p.max_dc_px,
+                max_dz=max_dz,
+                rot_weight=rot_weight,
+            )
         )
 
     @compile_options.jit
@@ -216,6 +299,11 @@ def main(argv=None) -> None:
             value,
         )
 
+    def ratio(err, size, tiny):
+        """err / size; NaN where the factor is not perturbed (size below `tiny`: px, log depth
+        ratio, deg), as a ratio to a rounding error says nothing."""
+        return jnp.where(size > tiny, err / jnp.maximum(size, tiny), jnp.nan)
+
     @compile_options.jit
     def errors(variables, d):
         out, _ = apply_module(net, variables, d["render"], d["real"], train=False)
@@ -230,19 +318,31 @@ def main(argv=None) -> None:
         flow = out.get("flow")
         flow_ratio = (
             jnp.nan
-            if flow is None
+            if flow is None or "flow" not in d
             else supervision.flow_loss(flow, d["flow"], d["flow_valid"], ones)
             / supervision.flow_loss(jnp.zeros_like(flow), d["flow"], d["flow_valid"], ones)
         )
+        dz = jnp.clip(d["dz"], -max_dz, max_dz)
+        rot_t = rotation_error_deg(quat_to_rotmat(d["dq"]), jnp.eye(3))
+        rot_e = rotation_error_deg(quat_to_rotmat(out["dq"]), quat_to_rotmat(d["dq"]))
+        asym = ~d["sym"]
         return (
             loss(out, d, 1.0) / loss(identity, d, 1.0),
-            dc_err / jnp.mean(jnp.linalg.norm(dc, axis=-1)),
+            ratio(dc_err, jnp.mean(jnp.linalg.norm(dc, axis=-1)), 1e-2),
             flow_ratio,
+            ratio(jnp.mean(jnp.abs(out["dz"] - dz)), jnp.mean(jnp.abs(dz)), 1e-4),
+            ratio(jnp.sum(jnp.where(asym, rot_e, 0.0)), jnp.sum(jnp.where(asym, rot_t, 0.0)), 1e-2),
         )
 
     def score(d, n=256):
         r = errors(variables, {k: v[:n] for k, v in d.items()})
-        return {"update_ratio": float(r[0]), "dc_ratio": float(r[1]), "flow_ratio": float(r[2])}
+        return {
+            "update_ratio": float(r[0]),
+            "dc_ratio": float(r[1]),
+            "flow_ratio": float(r[2]),
+            "dz_ratio": float(r[3]),  # mean |dz - dz_ideal| / mean |dz_ideal|
+            "rot_ratio": float(r[4]),  # angle of dq to the ideal / the ideal's angle (asymmetric)
+        }
 
     out_path = Path(a.out or f"bench/results/update_regression_{a.net}.json")
     meta = {
@@ -256,7 +356,7 @@ def main(argv=None) -> None:
     rng = np.random.default_rng(0)
     print(
         f"{'step':>6} {'s':>5} {'loss':>7} | train: L_upd ratio, dc ratio, EPE ratio | "
-        "val: L_upd, dc, EPE"
+        "val: L_upd, dc, EPE, dz, rot"
     )
     t0 = time.perf_counter()
     for i in range(a.steps + 1):
@@ -274,7 +374,9 @@ def main(argv=None) -> None:
             print(
                 f"{i:>6} {row['s']:>5.0f} {row['loss'] or float('nan'):>7.3f} | "
                 f"{tr['update_ratio']:.3f} {tr['dc_ratio']:.3f} {tr['flow_ratio']:.3f} | "
-                f"{va['update_ratio']:.3f} {va['dc_ratio']:.3f} {va['flow_ratio']:.3f}",
+                f"{va['update_ratio']:.3f} {va['dc_ratio']:.3f} {va['flow_ratio']:.3f} "
+                f"{va['dz_ratio']:.3f} {va['rot_ratio']:.3f} (train dz {tr['dz_ratio']:.3f}, "
+                f"rot {tr['rot_ratio']:.3f})",
                 flush=True,
             )
             out_path.parent.mkdir(parents=True, exist_ok=True)
