@@ -11,7 +11,7 @@ so it says whether and how fast the update can be learned, not whether `train.py
 
     python bench/update_regression.py --net marn --lr 3e-4 --rot-weight 0 --seconds 600
         [--net cnn] [--trans-only] [--only rot|depth|plane] [--plane-scale 0.3]
-        [--depth-weight 10] [--batch 16] [--epochs 6] [--flow-weight 1]
+        [--depth-weight 10] [--first depth:3000] [--batch 16] [--epochs 6] [--flow-weight 1]
         [--tuples cut.npz] [section.field=value ...]
 
 `--net cnn` is a plain 5-layer CNN on the stacked crops (an independent reference net);
@@ -19,7 +19,8 @@ so it says whether and how fast the update can be learned, not whether `train.py
 perturbs translation only; `--only rot|depth|plane` perturbs one factor of the error alone
 (rotation, depth along the ray, or the image plane across it) at the paper's magnitudes;
 `--plane-scale` scales the image-plane part of the paper's perturbations (the residual that a
-first iteration leaves) and `--depth-weight` weights L_update's depth term;
+first iteration leaves), `--depth-weight` weights L_update's depth term and `--first
+FACTOR:STEPS` trains on one factor alone before the rest (a curriculum);
 `--flow-weight` adds L_flow (FlowNetS against the true render -> real flow, cut with the
 tuples) to the objective; `--tuples` keeps the cut tuples in a .npz file (read when it exists,
 so variants of the net train on the same tuples without cutting again; the file does not
@@ -143,6 +144,14 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--depth-weight", type=float, default=1.0, help="weight of L_update's depth term"
     )
+    ap.add_argument(
+        "--first",
+        default=None,
+        metavar="FACTOR:STEPS",
+        help="a curriculum: the first STEPS steps on tuples perturbed in FACTOR (rot, depth, "
+        "plane) alone, cut as many times (--epochs), then the perturbations above; scored on "
+        "the latter throughout",
+    )
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--epochs", type=int, default=6, help="passes over the training split")
     ap.add_argument("--steps", type=int, default=100_000)
@@ -155,6 +164,12 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None)
     ap.add_argument("overrides", nargs="*", help="config overrides section.field=value")
     a = ap.parse_intermixed_args(argv)  # overrides may sit between options
+    if a.first is not None:
+        factor, _, n = a.first.partition(":")
+        if factor not in ("rot", "depth", "plane") or not n.isdigit():
+            ap.error(
+                f"--first: expected FACTOR:STEPS with FACTOR rot, depth or plane, got {a.first!r}"
+            )
     extra = ["train.perturb_rot_deg_min=0", "train.perturb_rot_deg_max=0"] if a.trans_only else []
     cfg = load_config(a.config, ["train.marn_gt_fraction=1.0", *extra, *a.overrides])
     p = cfg.pipeline
@@ -165,16 +180,18 @@ def main(argv=None) -> None:
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     meshes = objects.meshes
 
-    @compile_options.jit
-    def cut(batch, key):
+    def make_cut(only: str | None):
+        return compile_options.jit(lambda batch, key: cut(batch, key, only))
+
+    def cut(batch, key, only):
         obj_idx, R, t = batch["obj_idx"], batch["R"], batch["t"]
         n = obj_idx.size
-        if a.only is None:
+        if only is None:
             R0, t0 = training_perturbation(key, R, t, meshes.diameter[obj_idx], cfg)
             if a.plane_scale != 1.0:
                 t0 = scale_image_plane(t, t0, a.plane_scale)
         else:
-            R0, t0 = single_factor_perturbation(key, R, t, meshes.diameter[obj_idx], cfg, a.only)
+            R0, t0 = single_factor_perturbation(key, R, t, meshes.diameter[obj_idx], cfg, only)
         real, K_crop, ok = real_crops(
             batch["image"],
             batch["K"],
@@ -196,7 +213,8 @@ def main(argv=None) -> None:
         valid = ok & batch["obj_valid"].reshape(n)
         return rendered.rgb, real, target, objects.symmetric[obj_idx].reshape(n), valid
 
-    def tuples(ds, passes: int, augment: bool, seed: int) -> dict[str, np.ndarray]:
+    def tuples(ds, passes: int, augment: bool, seed: int, only=a.only) -> dict[str, np.ndarray]:
+        cut_fn = make_cut(only)
         loader = Loader(
             ds,
             4,
@@ -211,7 +229,7 @@ def main(argv=None) -> None:
         for _ in range(passes):
             for b in loader:
                 rgb, real, tgt, sym, valid = jax.device_get(
-                    cut(device_batch(b), jax.random.PRNGKey(1000 * seed + k))
+                    cut_fn(device_batch(b), jax.random.PRNGKey(1000 * seed + k))
                 )
                 k += 1
                 parts.append({"render": rgb, "real": real, "sym": sym, **tgt, "valid": valid})
@@ -237,6 +255,16 @@ def main(argv=None) -> None:
                 **{f"train/{k}": v for k, v in train.items()},
                 **{f"val/{k}": v for k, v in val.items()},
             )
+    first_factor, first_steps = None, 0
+    if a.first:
+        first_factor, _, n = a.first.partition(":")
+        first_steps = int(n)
+        first = tuples(train_ds, a.epochs, True, 3, only=first_factor)
+        print(
+            f"{len(first['render'])} training tuples of {first_factor} alone for the first "
+            f"{first_steps} steps",
+            flush=True,
+        )
     print(
         f"{len(train['render'])} training / {len(val['render'])} validation tuples in "
         f"{time.perf_counter() - t0:.0f} s",
@@ -383,9 +411,10 @@ def main(argv=None) -> None:
             out_path.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
             if time.perf_counter() - t0 > a.seconds:
                 break
-        idx = rng.integers(0, len(train["render"]), a.batch)
+        source = first if i < first_steps else train
+        idx = rng.integers(0, len(source["render"]), a.batch)
         variables, opt_state, value = step(
-            variables, opt_state, {k: v[idx] for k, v in train.items()}
+            variables, opt_state, {k: v[idx] for k, v in source.items()}
         )
         window.append(float(value))
         if i == 0:  # the budget counts training, not the compile of the first step
