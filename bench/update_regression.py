@@ -11,7 +11,8 @@ so it says whether and how fast the update can be learned, not whether `train.py
 
     python bench/update_regression.py --net marn --lr 3e-4 --rot-weight 0 --seconds 600
         [--net cnn] [--trans-only] [--only rot|depth|plane] [--plane-scale 0.3]
-        [--depth-weight 10] [--first depth:3000] [--batch 16] [--epochs 6] [--flow-weight 1]
+        [--depth-weight 10] [--first depth:3000] [--train-scenes 79] [--batch 16] [--epochs 6]
+        [--flow-weight 1]
         [--tuples cut.npz] [section.field=value ...]
 
 `--net cnn` is a plain 5-layer CNN on the stacked crops (an independent reference net);
@@ -20,7 +21,8 @@ perturbs translation only; `--only rot|depth|plane` perturbs one factor of the e
 (rotation, depth along the ray, or the image plane across it) at the paper's magnitudes;
 `--plane-scale` scales the image-plane part of the paper's perturbations (the residual that a
 first iteration leaves), `--depth-weight` weights L_update's depth term and `--first
-FACTOR:STEPS` trains on one factor alone before the rest (a curriculum);
+FACTOR:STEPS` trains on one factor alone before the rest (a curriculum); `--train-scenes N`
+cuts the training tuples from the first N scenes only (fewer distinct views, same validation);
 `--flow-weight` adds L_flow (FlowNetS against the true render -> real flow, cut with the
 tuples) to the objective; `--tuples` keeps the cut tuples in a .npz file (read when it exists,
 so variants of the net train on the same tuples without cutting again; the file does not
@@ -152,6 +154,13 @@ def main(argv=None) -> None:
         "plane) alone, cut as many times (--epochs), then the perturbations above; scored on "
         "the latter throughout",
     )
+    ap.add_argument(
+        "--train-scenes",
+        type=int,
+        default=None,
+        help="cut training tuples from the first N training scenes only (default: all but the "
+        "last, the validation scene)",
+    )
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--epochs", type=int, default=6, help="passes over the training split")
     ap.add_argument("--steps", type=int, default=100_000)
@@ -176,6 +185,15 @@ def main(argv=None) -> None:
     zoom = p.crop_mode == "zoom"
     train_ds, _ = build_datasets(cfg)
     train_ds, val_ds = hold_out_scenes(train_ds, 1)
+    if a.train_scenes:  # the first N of the remaining scenes: fewer views, the same validation
+        n = len({s for s, _ in train_ds.image_ids()})
+        if not 0 < a.train_scenes <= n:
+            ap.error(
+                f"--train-scenes: expected 1 .. {n} (the split's scenes but one), "
+                f"got {a.train_scenes}"
+            )
+        if a.train_scenes < n:
+            train_ds, _ = hold_out_scenes(train_ds, n - a.train_scenes)
     objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     meshes = objects.meshes
