@@ -173,6 +173,8 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None)
     ap.add_argument("overrides", nargs="*", help="config overrides section.field=value")
     a = ap.parse_intermixed_args(argv)  # overrides may sit between options
+    if a.only is not None and (a.trans_only or a.plane_scale != 1.0):
+        ap.error("--only perturbs one factor: it excludes --trans-only and --plane-scale")
     if a.first is not None:
         factor, _, n = a.first.partition(":")
         if factor not in ("rot", "depth", "plane") or not n.isdigit():
@@ -301,7 +303,7 @@ def main(argv=None) -> None:
 
     max_dz = MAX_DZ_LOG if zoom else p.max_dt_z_m
 
-    def loss(out, d, rot_weight, flow_weight=0.0):
+    def loss(out, d, rot_weight, flow_weight=0.0, depth_weight=1.0):
         flow = 0.0
         if flow_weight:
             ones = jnp.ones(d["sym"].shape, bool)
@@ -309,10 +311,10 @@ def main(argv=None) -> None:
                 out["flow"], d["flow"], d["flow_valid"], ones
             )
         depth = 0.0
-        if a.depth_weight != 1.0:  # L_update's depth term has weight 1; add the difference
+        if depth_weight != 1.0:  # L_update's depth term has weight 1; add the difference
             dz_t = jnp.clip(d["dz"], -max_dz, max_dz)
             err = jnp.abs(out["dz"] - dz_t) / model.marn.dz_scale
-            depth = (a.depth_weight - 1.0) * jnp.mean(jnp.where(err < 1, 0.5 * err**2, err - 0.5))
+            depth = (depth_weight - 1.0) * jnp.mean(jnp.where(err < 1, 0.5 * err**2, err - 0.5))
         return (
             flow
             + depth
@@ -335,7 +337,7 @@ def main(argv=None) -> None:
             out, new = apply_module(
                 net, {**variables, "params": params}, d["render"], d["real"], train=True
             )
-            return loss(out, d, a.rot_weight, a.flow_weight), new
+            return loss(out, d, a.rot_weight, a.flow_weight, a.depth_weight), new
 
         (value, new), grads = jax.value_and_grad(f, has_aux=True)(variables["params"])
         updates, opt_state = optimizer.update(grads, opt_state, variables["params"])
