@@ -175,12 +175,14 @@ def main(argv=None) -> None:
     a = ap.parse_intermixed_args(argv)  # overrides may sit between options
     if a.only is not None and (a.trans_only or a.plane_scale != 1.0):
         ap.error("--only perturbs one factor: it excludes --trans-only and --plane-scale")
+    first_factor, first_steps = None, 0
     if a.first is not None:
-        factor, _, n = a.first.partition(":")
-        if factor not in ("rot", "depth", "plane") or not n.isdigit():
+        first_factor, _, n = a.first.partition(":")
+        if first_factor not in ("rot", "depth", "plane") or not n.isdigit():
             ap.error(
                 f"--first: expected FACTOR:STEPS with FACTOR rot, depth or plane, got {a.first!r}"
             )
+        first_steps = int(n)
     extra = ["train.perturb_rot_deg_min=0", "train.perturb_rot_deg_max=0"] if a.trans_only else []
     cfg = load_config(a.config, ["train.marn_gt_fraction=1.0", *extra, *a.overrides])
     p = cfg.pipeline
@@ -199,6 +201,10 @@ def main(argv=None) -> None:
     objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     meshes = objects.meshes
+
+    # the flow targets (a third of a tuple's memory) only for L_flow, or for a --tuples cache,
+    # which a later run with L_flow may read
+    keep_flow = bool(a.flow_weight) or a.tuples is not None
 
     def make_cut(only: str | None):
         return compile_options.jit(lambda batch, key: cut(batch, key, only))
@@ -227,9 +233,10 @@ def main(argv=None) -> None:
             meshes, obj_idx.reshape(n), R0, t0, K_crop, height=s, width=s, stop_gradient=True
         )
         target = supervision.ideal_update(R0, t0, R, t, K_crop, zoom)
-        target["flow"], target["flow_valid"] = rendered_true_flow(
-            objects, obj_idx.reshape(n), rendered.depth, K_crop, R0, t0, R, t
-        )
+        if keep_flow:
+            target["flow"], target["flow_valid"] = rendered_true_flow(
+                objects, obj_idx.reshape(n), rendered.depth, K_crop, R0, t0, R, t
+            )
         valid = ok & batch["obj_valid"].reshape(n)
         return rendered.rgb, real, target, objects.symmetric[obj_idx].reshape(n), valid
 
@@ -253,9 +260,6 @@ def main(argv=None) -> None:
                 )
                 k += 1
                 parts.append({"render": rgb, "real": real, "sym": sym, **tgt, "valid": valid})
-        if not a.flow_weight:  # a third of a tuple's memory, unused without L_flow
-            for q in parts:
-                q.pop("flow"), q.pop("flow_valid")
         flat = {key: np.concatenate([q[key] for q in parts]) for key in parts[0]}
         keep = flat.pop("valid")
         return {key: v[keep] for key, v in flat.items()}
@@ -275,10 +279,7 @@ def main(argv=None) -> None:
                 **{f"train/{k}": v for k, v in train.items()},
                 **{f"val/{k}": v for k, v in val.items()},
             )
-    first_factor, first_steps = None, 0
-    if a.first:
-        first_factor, _, n = a.first.partition(":")
-        first_steps = int(n)
+    if first_factor is not None:
         first = tuples(train_ds, a.epochs, True, 3, only=first_factor)
         print(
             f"{len(first['render'])} training tuples of {first_factor} alone for the first "
@@ -310,25 +311,17 @@ def main(argv=None) -> None:
             flow = flow_weight * supervision.flow_loss(
                 out["flow"], d["flow"], d["flow_valid"], ones
             )
-        depth = 0.0
-        if depth_weight != 1.0:  # L_update's depth term has weight 1; add the difference
-            dz_t = jnp.clip(d["dz"], -max_dz, max_dz)
-            err = jnp.abs(out["dz"] - dz_t) / model.marn.dz_scale
-            depth = (depth_weight - 1.0) * jnp.mean(jnp.where(err < 1, 0.5 * err**2, err - 0.5))
-        return (
-            flow
-            + depth
-            + supervision.update_loss(
-                out,
-                {"dq": d["dq"], "dc_px": d["dc_px"], "dz": d["dz"]},
-                d["sym"],
-                jnp.ones(d["sym"].shape, bool),
-                dc_unit_px=p.dc_scale_px,
-                dz_unit=model.marn.dz_scale,
-                max_dc_px=p.max_dc_px,
-                max_dz=max_dz,
-                rot_weight=rot_weight,
-            )
+        return flow + supervision.update_loss(
+            out,
+            {"dq": d["dq"], "dc_px": d["dc_px"], "dz": d["dz"]},
+            d["sym"],
+            jnp.ones(d["sym"].shape, bool),
+            dc_unit_px=p.dc_scale_px,
+            dz_unit=model.marn.dz_scale,
+            max_dc_px=p.max_dc_px,
+            max_dz=max_dz,
+            rot_weight=rot_weight,
+            depth_weight=depth_weight,
         )
 
     @compile_options.jit

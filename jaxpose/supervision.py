@@ -69,6 +69,7 @@ def update_loss(
     max_dc_px: float,
     max_dz: float,
     rot_weight: float = 1.0,
+    depth_weight: float = 1.0,
 ) -> Array:
     """L_update: Huber loss of MARN's outputs against the ideal update, scalar.
 
@@ -76,14 +77,14 @@ def update_loss(
     left out); mask (...) bool. Each component is divided by its head's unit (DQ_UNIT,
     `dc_unit_px`, `dz_unit`) and the targets are clipped to the update's clamp (`max_dc_px`,
     `max_dz`), so an out-of-reach target asks for the largest step, not an impossible one.
-    The rotation term is weighted by `rot_weight`.
+    The rotation term is weighted by `rot_weight`, the depth term by `depth_weight`.
     """
     dc_t = jnp.clip(target["dc_px"], -max_dc_px, max_dc_px)
     dz_t = jnp.clip(target["dz"], -max_dz, max_dz)
     rot = jnp.sum(_huber((marn_out["dq"] - target["dq"]) / DQ_UNIT), axis=-1)
     rot = jnp.where(symmetric, 0.0, rot_weight * rot)
     trans = jnp.sum(_huber((marn_out["dc_px"] - dc_t) / dc_unit_px), axis=-1)
-    depth = _huber((marn_out["dz"] - dz_t) / dz_unit)
+    depth = depth_weight * _huber((marn_out["dz"] - dz_t) / dz_unit)
     per = rot + trans + depth
     m = jnp.asarray(mask, bool)
     return jnp.sum(jnp.where(m, per, 0.0)) / jnp.maximum(jnp.sum(m), 1)

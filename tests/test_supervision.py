@@ -79,7 +79,7 @@ def test_update_loss_is_zero_at_the_ideal_and_ignores_symmetric_rotation():
     assert float(supervision.update_loss(at_clamp, far, ~sym, mask, **kw_clamped)) < 1e-10
 
 
-def test_update_loss_rotation_weight():
+def test_update_loss_rotation_and_depth_weights():
     n = 4
     R, t, R_gt, t_gt = _poses(n, 5)
     K = np.broadcast_to(K_NP, (n, 3, 3))
@@ -94,6 +94,9 @@ def test_update_loss_rotation_weight():
     for w in (1.0, 0.25, 0.0):
         got = float(supervision.update_loss(pred, target, sym, mask, rot_weight=w, **kw))
         np.testing.assert_allclose(got, w * rot + depth, rtol=1e-4)
+    for w in (10.0, 0.0):
+        got = float(supervision.update_loss(pred, target, sym, mask, depth_weight=w, **kw))
+        np.testing.assert_allclose(got, rot + w * depth, rtol=1e-4)
 
 
 def _flow_reference(depth, K, R, t, R_gt, t_gt, depth_gt, rel_tol=0.02, abs_tol=0.005):
