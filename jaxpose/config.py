@@ -72,6 +72,9 @@ class PipelineConfig:
     # projected box's larger side resized to crop_size (DeepIM), K_crop carrying the scale
     crop_mode: str = "fixed"
     zoom: float = 1.5
+    # the zoom of iterations 2..T (0: `zoom`): once the first iteration has centred the object,
+    # a tighter window gives the net more pixels of it (beyond the paper)
+    zoom_later: float = 0.0
     # the paper masks the real crop to the current pose's projected box padded by epsilon_px;
     # False keeps the whole window (where a far-off start leaves the true object outside the box)
     box_mask: bool = True
@@ -317,6 +320,11 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("pipeline.iterations and train.train_iterations must be >= 0")
     if p.pose_update == "flow" and cfg.model.variant == 1:
         raise ConfigError("pipeline.pose_update='flow' needs MARN's flow: model.variant 2, 3 or 4")
+    if p.zoom_later < 0 or (p.zoom_later > 0 and p.crop_mode != "zoom"):
+        raise ConfigError(
+            "pipeline.zoom_later must be 0 (the first iteration's zoom) or > 0 with "
+            f"pipeline.crop_mode='zoom', got {p.zoom_later} with {p.crop_mode!r}"
+        )
     if p.crop_size % 64:
         raise ConfigError(f"pipeline.crop_size must be a multiple of 64, got {p.crop_size}")
     if not 0.0 <= cfg.train.marn_gt_fraction <= 1.0:

@@ -111,7 +111,7 @@ def _top_left(center_px: jnp.ndarray, crop_hw: tuple[int, int], scale: jnp.ndarr
 
 
 def zoom_scale(
-    uv_corners: jnp.ndarray, crop_w: int, zoom: float, image_hw: tuple[int, int]
+    uv_corners: jnp.ndarray, crop_w: int, zoom: float | jnp.ndarray, image_hw: tuple[int, int]
 ) -> jnp.ndarray:
     """Crop pixels per image pixel of a zoom-in window (module docstring).
 
@@ -188,22 +188,24 @@ def object_window(
     bbox_max: jnp.ndarray,
     crop_hw: tuple[int, int],
     image_hw: tuple[int, int],
-    zoom: float = 0.0,
+    zoom: float | jnp.ndarray = 0.0,
 ) -> Window:
     """The window centred on the projected object origin at pose (R, t) (module docstring).
 
     K (B, 3, 3) of the image (image_hw = (H, W)); R (B, 3, 3), t (B, 3) metres; bbox_min /
     bbox_max (B, 3) metres, object frame; zoom 0: native resolution, > 0: ``zoom`` x the
-    projected box's larger side. Finite for any pose (see ``Window.in_front``).
+    projected box's larger side (a Python number, or a traced scalar array, which must be > 0:
+    a zoom-in window whose zoom varies under `jit`). Finite for any pose (see
+    ``Window.in_front``).
     """
     crop_h, crop_w = _check_crop_hw(crop_hw)
     corners = geometry.box_corners(bbox_min, bbox_max)
     uv, corner_valid = geometry.project_box(K, R, t, corners)
     center_px, t_z_m = geometry.center_from_translation(t, K)
-    if zoom > 0:
-        scale = zoom_scale(uv, crop_w, zoom, image_hw)
-    else:
+    if isinstance(zoom, int | float) and zoom <= 0:  # static: the native-resolution window
         scale = jnp.ones((K.shape[0],), jnp.float32)
+    else:
+        scale = zoom_scale(uv, crop_w, zoom, image_hw)
     top_left = _top_left(center_px, (crop_h, crop_w), scale)
     K_crop = geometry.intrinsics_for_crop(K, top_left)
     K_crop = K_crop * jnp.stack([scale, scale, jnp.ones_like(scale)], axis=-1)[..., None]
@@ -226,7 +228,7 @@ def real_crop(
     crop_hw: tuple[int, int] = (256, 256),
     epsilon_px: float = 10.0,
     softness_px: float = 0.0,
-    zoom: float = 0.0,
+    zoom: float | jnp.ndarray = 0.0,
     masked: bool = True,
 ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The real-image MARN input: box-masked image, window on the projected object centre.
@@ -244,7 +246,8 @@ def real_crop(
       epsilon_px: box padding per side in pixels (paper: 10).
       softness_px: mask edge softness (module docstring); 0 is the paper's hard mask.
       zoom: 0 for the paper's native-resolution window; > 0 for a zoom-in window of ``zoom`` x
-        the projected box's larger side (module docstring).
+        the projected box's larger side (module docstring); a traced scalar is a zoom-in
+        window (`object_window`).
       masked: static; True masks the crop to the padded box (paper), False keeps the whole
         window (the validity test still uses the padded box).
 

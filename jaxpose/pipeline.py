@@ -7,7 +7,8 @@ the projected 3D box padded by epsilon, run MARN on (render, real), and update t
 c <- c + dc, t_z <- t_z + dt_z, R <- dR R, t_x, t_y by eq. 1. With `pipeline.crop_mode="zoom"`
 the window follows the projected box and is resized to the crop (`crops` module docstring);
 MARN's centre shift is then in crop pixels (divided by the crop's scale for the image) and
-its depth output a log depth ratio, the units the network sees. `refine` scans `refine_step`;
+its depth output a log depth ratio, the units the network sees; `pipeline.zoom_later` gives
+iterations 2..T their own zoom (`iteration_zooms`). `refine` scans `refine_step`;
 the number of iterations is static; gradients flow through every iteration, the render, the
 crop position and the initial pose back into PPN unless `pipeline.stop_gradient_render` /
 `stop_gradient_crop` / `stop_gradient_iterations` cut them.
@@ -223,19 +224,22 @@ def real_crops(
     bbox_min: jax.Array,
     bbox_max: jax.Array,
     cfg: Config,
+    zoom: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The real crops of D poses per image (box-masked unless `pipeline.box_mask` is False),
     flattened to N = B * D.
 
     images (B, H, W, 3), K (B, 3, 3), R (B, D, 3, 3), t (B, D, 3), bbox_min / bbox_max
     (B, D, 3) -> crops (N, S, S, 3), K_crop (N, 3, 3), in_view (N,). The D crops of an image
-    share that image (a vmap over slots, no copy per instance).
+    share that image (a vmap over slots, no copy per instance). zoom: a scalar array, this
+    iteration's zoom (`iteration_zooms`; zoom crops only); None: `pipeline.zoom`.
     """
     p = cfg.pipeline
     size = p.crop_size
     b, d = R.shape[:2]
 
-    zoom = p.zoom if p.crop_mode == "zoom" else 0.0
+    if zoom is None:
+        zoom = p.zoom if p.crop_mode == "zoom" else 0.0
 
     def per_slot(R_s, t_s, bmin_s, bmax_s):
         return crops.real_crop(
@@ -269,6 +273,7 @@ def refine_step(
     train: bool = False,
     instance_mask: jax.Array | None = None,
     flow_pyramid: bool = False,
+    zoom: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array, Any, StepRecord]:
     """One refinement iteration: crop, render, MARN, bounded update (or, with
     `pipeline.pose_update="flow"`, the pose solved from MARN's flow: `jaxpose.flow_pose`).
@@ -276,8 +281,8 @@ def refine_step(
     images (B, H, W, 3) float32 [0, 1], K (B, 3, 3); R (B, D, 3, 3), t (B, D, 3) metres;
     obj_idx (B, D) int32; instance_mask (N,) bool, the instances that count in MARN's batch
     statistics in training mode (None: all); flow_pyramid: the record's `marn` also holds
-    FlowNetS's raw levels flow2 .. flow6 (the multi-scale L_flow's inputs, variants 2-4).
-    Returns (R_new (B, D, 3, 3), t_new (B, D, 3), MARN
+    FlowNetS's raw levels flow2 .. flow6 (the multi-scale L_flow's inputs, variants 2-4); zoom
+    as in `real_crops`. Returns (R_new (B, D, 3, 3), t_new (B, D, 3), MARN
     variables (with updated batch statistics in training mode), StepRecord over N = B * D
     instances).
     """
@@ -287,7 +292,7 @@ def refine_step(
     meshes = objects.meshes
     R_c, t_c = jax.lax.stop_gradient((R, t)) if p.stop_gradient_crop else (R, t)
     real, K_crop, in_view = real_crops(
-        images, K, R_c, t_c, meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx], model.cfg
+        images, K, R_c, t_c, meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx], model.cfg, zoom
     )
     # non-finite image pixels (a damaged frame) would turn MARN's outputs and attention maps
     # into NaN: they enter as 0 and the instance is marked invalid
@@ -354,6 +359,16 @@ def refine_step(
     return R_new.reshape(b, d, 3, 3), t_new.reshape(b, d, 3), marn_variables, record
 
 
+def iteration_zooms(cfg: Config, iterations: int) -> jax.Array | None:
+    """The zoom of each refinement iteration, (T,) float32: `pipeline.zoom` for the first and
+    `pipeline.zoom_later` for the others; None where every iteration uses the config's one
+    (fixed crops, `zoom_later` 0 or equal to `zoom`), which keeps the zoom a static number."""
+    p = cfg.pipeline
+    if p.crop_mode != "zoom" or p.zoom_later <= 0 or p.zoom_later == p.zoom:
+        return None
+    return jnp.array([p.zoom] + [p.zoom_later] * (iterations - 1), jnp.float32)
+
+
 def refine(
     model: PoseModel,
     marn_variables: Any,
@@ -380,11 +395,12 @@ def refine(
     n = b * d
     R0, t0, valid = sanitize_pose(R0, t0, p.min_t_z_m)
 
-    def step(carry, _):
+    def step(carry, zoom):
         R, t, variables = carry  # R (B, D, 3, 3), t (B, D, 3)
         R_new, t_new, variables, record = refine_step(
-            model, variables, objects, images, K, R, t, obj_idx, train, instance_mask, flow_pyramid
-        )
+            model, variables, objects, images, K, R, t, obj_idx, train, instance_mask,
+            flow_pyramid, zoom,
+        )  # fmt: skip
         # the next iteration starts from this one's pose as a constant; the first keeps the
         # gradient into R0, t0 (PPN's poses)
         pose = (R_new, t_new)
@@ -395,8 +411,9 @@ def refine(
     # for unroll=True at length 1)
     unroll = iterations + 1 if p.unroll_iterations else 1
     (_, _, marn_variables), (R_seq, t_seq, records) = jax.lax.scan(
-        step, (R0, t0, marn_variables), None, length=iterations, unroll=unroll
-    )
+        step, (R0, t0, marn_variables), iteration_zooms(model.cfg, iterations),
+        length=iterations, unroll=unroll,
+    )  # fmt: skip
     # (T, B, D, ...) -> (N, T + 1, ...)
     R_iters = jnp.concatenate([R0[None], R_seq], axis=0).reshape(iterations + 1, n, 3, 3)
     t_iters = jnp.concatenate([t0[None], t_seq], axis=0).reshape(iterations + 1, n, 3)

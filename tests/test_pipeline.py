@@ -288,6 +288,50 @@ def test_stop_gradient_switches_cut_only_their_path(setup):
     assert crop[0] > 0 and crop[2] == 0.0 and crop[3] > 0
 
 
+def test_zoom_later_gives_the_later_iterations_their_window(setup):
+    """`pipeline.zoom_later`: two iterations equal one at `zoom` followed by one at
+    `zoom_later` from its pose (the zoom traced through the scan against a static number), and
+    the second window's scale is crop_size over zoom_later x the projected box's larger side,
+    computed here in float64 numpy."""
+    cfg, ds, objects, model, variables, images = setup
+    sample = ds[0]
+    images_f = jnp.asarray(images[:1], jnp.float32) / 255.0
+    K = jnp.asarray(sample.K)[None]
+    o = ds.obj_index(int(sample.instances.obj_id[0]))
+    obj_idx = jnp.asarray([[o]], jnp.int32)
+    R0 = jnp.asarray(sample.instances.R[:1])[None]
+    t0 = (jnp.asarray(sample.instances.t[:1]) + jnp.array([[0.01, -0.008, 0.03]]))[None]
+    assert cfg.pipeline.crop_mode == "zoom" and cfg.pipeline.zoom == 2.0
+
+    def run(iterations, R, t, **changes):
+        m = PoseModel(cfg=override(cfg, **changes), num_classes=model.num_classes)
+        return refine(m, variables["marn"], objects, images_f, K, R, t, obj_idx, iterations)
+
+    both = run(2, R0, t0, **{"pipeline.zoom_later": 1.0})
+    first = run(1, R0, t0)
+    second = run(1, first.R_iters[:, 1][None], first.t_iters[:, 1][None],
+                 **{"pipeline.zoom": 1.0})  # fmt: skip
+    np.testing.assert_allclose(both.t_iters[:, 1], first.t_iters[:, 1], atol=1e-6)
+    np.testing.assert_allclose(both.t_iters[:, 2], second.t_iters[:, 1], atol=1e-5)
+    np.testing.assert_allclose(both.R_iters[:, 2], second.R_iters[:, 1], atol=1e-5)
+    np.testing.assert_allclose(both.records.real[1], second.records.real[0], atol=1e-5)
+
+    # the scale of each window from the pose it started at, in float64
+    m = objects.meshes
+    lo, hi = np.asarray(m.bbox_min[o], np.float64), np.asarray(m.bbox_max[o], np.float64)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])  # fmt: skip
+    Kn = np.asarray(sample.K, np.float64)
+    for it, zoom in ((0, 2.0), (1, 1.0)):
+        R = np.asarray(both.R_iters[0, it], np.float64)
+        t = np.asarray(both.t_iters[0, it], np.float64)
+        uvw = (corners @ R.T + t) @ Kn.T
+        uv = uvw[:, :2] / uvw[:, 2:]
+        extent = np.max(uv.max(0) - uv.min(0))
+        want = cfg.pipeline.crop_size / (zoom * extent)
+        np.testing.assert_allclose(float(both.records.scale[it, 0]), want, rtol=1e-5)
+
+
 def test_render_at_ground_truth_overlays_the_real_crop(setup):
     """The geometry MARN learns from, on the synthetic set's own annotations: for instances at
     least 95 % visible, the render at the ground-truth pose through `real_crops`' K_crop covers
