@@ -202,7 +202,7 @@ def object_window(
     corners = geometry.box_corners(bbox_min, bbox_max)
     uv, corner_valid = geometry.project_box(K, R, t, corners)
     center_px, t_z_m = geometry.center_from_translation(t, K)
-    if isinstance(zoom, int | float) and zoom <= 0:  # static: the native-resolution window
+    if not isinstance(zoom, jax.Array) and float(zoom) <= 0:  # the native-resolution window
         scale = jnp.ones((K.shape[0],), jnp.float32)
     else:
         scale = zoom_scale(uv, crop_w, zoom, image_hw)
