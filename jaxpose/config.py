@@ -53,6 +53,9 @@ class DataConfig:
     synthetic_test_scenes: int = 2
     synthetic_max_objects: int = 3
     synthetic_seed: int = 0
+    # the objects' rotations: "uniform" over SO(3), or "hemisphere" (LINEMOD-like views from
+    # the object's upper hemisphere, `jaxpose.data.synthetic.hemisphere_rotation`)
+    synthetic_rotations: str = "uniform"
     image_height: int = 480
     image_width: int = 640
     max_objects: int = 4  # padded object slots per image
@@ -197,6 +200,7 @@ _CHOICES = {
     "pipeline.crop_mode": ("fixed", "zoom"),
     "pipeline.pose_update": ("regress", "flow"),
     "data.dataset": ("synthetic", "lm", "lmo", "ycbv"),
+    "data.synthetic_rotations": ("uniform", "hemisphere"),
     "train.schedule": ("cosine", "constant"),
     "train.nan_policy": ("skip", "stop"),
 }

@@ -175,11 +175,46 @@ def test_deterministic_and_idempotent(tiny, tmp_path):
     (tmp_path / "foreign").mkdir()
     with pytest.raises(FileExistsError, match="not a complete jaxpose synthetic dataset"):
         synthetic.ensure_dataset(tmp_path / "foreign", **TINY)
+    # a marker from before `rotations` existed means uniform rotations, the only kind then
+    marker = again / synthetic.MARKER
+    legacy = {k: v for k, v in json.loads(marker.read_text()).items() if k != "rotations"}
+    marker.write_text(json.dumps(legacy))
+    assert synthetic.ensure_dataset(again, **TINY) == again
+    with pytest.raises(ValueError, match="rotations: 'uniform' there, 'hemisphere' asked"):
+        synthetic.ensure_dataset(again, **{**TINY, "rotations": "hemisphere"})
     other = synthetic.ensure_dataset(tmp_path / "other", **{**TINY, "seed": 4, "num_scenes": 1})
     assert (other / "train/000000/rgb/000000.jpg").read_bytes() != (
         tiny / "train/000000/rgb/000000.jpg"
     ).read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "foreign", "other"]
+
+
+def test_hemisphere_rotations_are_views_from_the_upper_hemisphere():
+    """`rotations="hemisphere"`: proper rotations whose camera sits above the object's x-y
+    plane at the documented elevations (the sine uniform over the band), all round it, with
+    the object's z axis up in the image within the in-plane bound; float64 numpy geometry."""
+    rng = np.random.default_rng(7)
+    R = np.stack([synthetic.hemisphere_rotation(rng) for _ in range(4000)])
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    cam = -R[:, 2, :]  # the direction from the object to the camera, object frame
+    lo, hi = np.sin(np.radians(synthetic.HEMISPHERE_ELEVATION_DEG))
+    assert np.all((cam[:, 2] >= lo - 1e-12) & (cam[:, 2] <= hi + 1e-12))
+    mid = np.mean(cam[:, 2] < 0.5 * (lo + hi))
+    assert 0.46 < mid < 0.54, mid  # uniform in the sine: half the views below the middle
+    azimuth = np.arctan2(cam[:, 1], cam[:, 0])
+    assert np.histogram(azimuth, bins=8, range=(-np.pi, np.pi))[0].min() > 350  # 500 each
+    up = R[:, :, 2]  # the object's z axis in the camera frame (image y points down)
+    inplane = np.degrees(np.arctan2(up[:, 0], -up[:, 1]))
+    bound = synthetic.HEMISPHERE_INPLANE_DEG
+    assert np.all(np.abs(inplane) <= bound + 1e-9)
+    assert np.abs(inplane).max() > 0.98 * bound
+    # uniform rotations reach every elevation and in-plane angle
+    Ru = np.stack([synthetic._random_rotation(rng) for _ in range(2000)])
+    assert np.mean(-Ru[:, 2, 2] < 0) > 0.4
+    with pytest.raises(ValueError, match="rotations: expected one of"):
+        synthetic.SyntheticConfig(rotations="upright")
 
 
 def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch):

@@ -26,6 +26,7 @@ def build_datasets(cfg: Config):
             seed=d.synthetic_seed,
             height=d.image_height,
             width=d.image_width,
+            rotations=d.synthetic_rotations,
         )
         preset = "synthetic"
     else:

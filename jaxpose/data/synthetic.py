@@ -3,13 +3,15 @@
     python -m jaxpose.data.synthetic --out data/synthetic --scenes 20 --images-per-scene 25 \
         --seed 0 [--test-scenes 2] [--max-objects 3] [--backgrounds DIR] [--height 480 --width 640]
 
-Each image shows 1 to K distinct built-in objects at uniformly random rotations, depths in
-`depth_range_m` and centres spread over the image, rendered one by one with the project's
-renderer (`renderers.render`, Lambertian shading under a random light) and composited by depth,
-so they occlude each other: `mask` is each object's full silhouette (the renderer's hard mask,
-`tri_id >= 0`), `mask_visib` the part of it in front of every other object. The background is
-a procedural texture, or a random crop of an image from --backgrounds (e.g. PASCAL VOC). A
-light blur and sensor noise finish the image. The camera is LINEMOD's (scaled to the size).
+Each image shows 1 to K distinct built-in objects at random rotations (`rotations`: uniform
+over SO(3), or "hemisphere": LINEMOD-like views from the object's upper hemisphere, see
+`hemisphere_rotation`), depths in `depth_range_m` and centres spread over the image, rendered
+one by one with the project's renderer (`renderers.render`, Lambertian shading under a random
+light) and composited by depth, so they occlude each other: `mask` is each object's full
+silhouette (the renderer's hard mask, `tri_id >= 0`), `mask_visib` the part of it in front of
+every other object. The background is a procedural texture, or a random crop of an image from
+--backgrounds (e.g. PASCAL VOC). A light blur and sensor noise finish the image. The camera
+is LINEMOD's (scaled to the size).
 
 Output: a BOP dataset (models/ + models_info.json; train/ and test/ scenes with rgb (JPEG by
 default, like BOP's PBR images; --rgb-format png for lossless), depth, mask, mask_visib and
@@ -46,6 +48,7 @@ __all__ = [
     "generate",
     "load_meshes",
     "main",
+    "hemisphere_rotation",
     "random_layout",
     "render_scene",
 ]
@@ -53,6 +56,13 @@ __all__ = [
 PRESET = bop.PRESETS["synthetic"]
 MARKER = "jaxpose_synthetic.json"
 FORMAT_VERSION = 1
+ROTATIONS = ("uniform", "hemisphere")
+# what a marker written before a field existed means by its absence (the behaviour then)
+_MARKER_DEFAULTS = {"rotations": "uniform"}
+# "hemisphere" views (`hemisphere_rotation`): elevation of the camera above the object's x-y
+# plane and its turn about the optical axis, degrees
+HEMISPHERE_ELEVATION_DEG = (10.0, 80.0)
+HEMISPHERE_INPLANE_DEG = 30.0
 _SPLITS = {"train": 0, "test": 1}
 
 
@@ -71,6 +81,7 @@ class SyntheticConfig:
     backgrounds: str | None = None
     min_visib_target: float = 0.1  # test_targets_bop19.json lists instances at least this visible
     rgb_format: str = "jpg"  # "jpg" (quality 95, as BOP's PBR images) or "png" (lossless)
+    rotations: str = "uniform"  # "uniform" over SO(3) or "hemisphere" (`hemisphere_rotation`)
 
     def __post_init__(self):
         for name in ("num_scenes", "images_per_scene", "max_objects", "height", "width"):
@@ -83,6 +94,8 @@ class SyntheticConfig:
             raise ValueError(f"depth_range_m: expected 0 < min <= max, got {self.depth_range_m}")
         if self.rgb_format not in ("jpg", "png"):
             raise ValueError(f"rgb_format: expected 'jpg' or 'png', got {self.rgb_format!r}")
+        if self.rotations not in ROTATIONS:
+            raise ValueError(f"rotations: expected one of {ROTATIONS}, got {self.rotations!r}")
 
     @property
     def K(self) -> np.ndarray:
@@ -162,6 +175,26 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     return q
 
 
+def hemisphere_rotation(rng: np.random.Generator) -> np.ndarray:
+    """R (3, 3) of a LINEMOD-like view: the camera on the object's upper hemisphere (object z
+    up), at an azimuth uniform in [0, 360) deg and an elevation above the object's x-y plane
+    whose sine is uniform over `HEMISPHERE_ELEVATION_DEG` (uniform on that band of the
+    sphere), looking at the object's origin with the object's z axis up in the image, then
+    turned about its optical axis by up to `HEMISPHERE_INPLANE_DEG` either way."""
+    lo, hi = np.sin(np.radians(HEMISPHERE_ELEVATION_DEG))
+    el = np.arcsin(rng.uniform(lo, hi))
+    az = rng.uniform(0.0, 2.0 * np.pi)
+    psi = np.radians(rng.uniform(-HEMISPHERE_INPLANE_DEG, HEMISPHERE_INPLANE_DEG))
+    # the camera's axes in the object frame: z along the view, x to the right, y down
+    z = -np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(psi), np.sin(psi)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return turn @ np.stack([x, y, z])
+
+
 def random_layout(rng: np.random.Generator, cfg: SyntheticConfig, diam: np.ndarray, K: np.ndarray):
     """Object ids and poses of one image: distinct objects, centres kept apart when possible.
 
@@ -185,7 +218,9 @@ def random_layout(rng: np.random.Generator, cfg: SyntheticConfig, diam: np.ndarr
                 break  # fmt: skip
         centres.append(c)
         radii.append(r_px)
-        R.append(_random_rotation(rng))
+        R.append(
+            hemisphere_rotation(rng) if cfg.rotations == "hemisphere" else _random_rotation(rng)
+        )
         t.append(z * np.linalg.solve(K.astype(np.float64), [c[0], c[1], 1.0]))
     return idx, np.asarray(R), np.asarray(t)
 
@@ -315,6 +350,7 @@ def _check_existing(path: Path, cfg: SyntheticConfig) -> None:
         )
     have = json.loads(marker.read_text())
     want = cfg.to_json()
+    have = {**_MARKER_DEFAULTS, **have}
     diff = [k for k in want if have.get(k) != want[k]]
     if diff:
         details = ", ".join(f"{k}: {have.get(k)!r} there, {want[k]!r} asked" for k in diff)
@@ -335,6 +371,7 @@ def ensure_dataset(
     depth_range_m: tuple[float, float] = (0.5, 1.2),
     rgb_format: str = "jpg",
     progress: bool = True,
+    rotations: str = "uniform",
 ) -> Path:
     """The synthetic dataset at `path`, generated first if missing (see module docstring).
 
@@ -347,6 +384,7 @@ def ensure_dataset(
         max_objects=max_objects, seed=seed, height=height, width=width,
         depth_range_m=tuple(depth_range_m),
         backgrounds=None if backgrounds is None else str(backgrounds), rgb_format=rgb_format,
+        rotations=rotations,
     )  # fmt: skip
     path = Path(path)
     if path.exists():
@@ -378,6 +416,7 @@ FLAG_OF_FIELD = {
     "width": "--width",
     "depth_range_m": "--depth-range",
     "rgb_format": "--rgb-format",
+    "rotations": "--rotations",
 }
 
 
@@ -408,13 +447,16 @@ def main(argv: Sequence[str] | None = None) -> None:
                    help="object depth range in metres")  # fmt: skip
     p.add_argument("--rgb-format", choices=("jpg", "png"), default="jpg",
                    help="rgb image files (masks and depth are always PNG)")  # fmt: skip
+    p.add_argument("--rotations", choices=ROTATIONS, default="uniform",
+                   help="object rotations: uniform over SO(3), or views from the object's upper "
+                   "hemisphere (LINEMOD-like)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
         path = ensure_dataset(
             a.out, a.scenes, a.images_per_scene, a.test_scenes, a.max_objects, a.seed, a.height,
             a.width, a.backgrounds, tuple(a.depth_range), a.rgb_format,
-            progress=not a.no_progress,
+            progress=not a.no_progress, rotations=a.rotations,
         )  # fmt: skip
     except (ValueError, FileExistsError, FileNotFoundError) as e:
         raise SystemExit(f"error: {_cli_message(e)}") from None
