@@ -80,7 +80,7 @@ def score_fn(model: PoseModel):
             conf_c.reshape(*obj_idx.shape, s * s), (i * s + j)[..., None], -1
         )[..., 0]
         flat = conf_c.reshape(*obj_idx.shape, s * s)
-        others = jnp.where(jnp.arange(s * s) == (i * s + j)[..., None], -1.0, flat)
+        others = jnp.where(jnp.arange(s * s)[None, None] == (i * s + j)[..., None], -1.0, flat)
         conf_bg = others.max(-1)
         top1 = conf_obj > conf_bg
         # the pose at the oracle cell
@@ -102,7 +102,9 @@ def score_fn(model: PoseModel):
         c_det, _ = geometry.center_from_translation(det.t, batch["K"][:, None])  # (B, D, 2)
         c_gt_in, _ = geometry.center_from_translation(t_gt, batch["K"][:, None])
         scale = PPN_INPUT / jnp.asarray(batch["image"].shape[1:3], jnp.float32)[::-1]
-        dist = jnp.linalg.norm((c_det[:, None] - c_gt_in[:, :, None]) * scale, axis=-1)
+        dist = jnp.linalg.norm(
+            (c_det[:, None] - c_gt_in[:, :, None]) * scale[None, None, None], axis=-1
+        )
         same = (det.class_idx[:, None] == obj_idx[:, :, None]) & det.valid[:, None]
         dist = jnp.where(same, dist, jnp.inf)  # (B, O, D)
         k = jnp.argmin(dist, axis=-1)

@@ -46,9 +46,9 @@ __all__ = [
     "compose_image",
     "ensure_dataset",
     "generate",
+    "hemisphere_rotation",
     "load_meshes",
     "main",
-    "hemisphere_rotation",
     "random_layout",
     "render_scene",
 ]
@@ -180,7 +180,9 @@ def hemisphere_rotation(rng: np.random.Generator) -> np.ndarray:
     up), at an azimuth uniform in [0, 360) deg and an elevation above the object's x-y plane
     whose sine is uniform over `HEMISPHERE_ELEVATION_DEG` (uniform on that band of the
     sphere), looking at the object's origin with the object's z axis up in the image, then
-    turned about its optical axis by up to `HEMISPHERE_INPLANE_DEG` either way."""
+    turned about its optical axis by up to `HEMISPHERE_INPLANE_DEG` either way. (`random_layout`
+    then places the object anywhere in the image, which tilts the true line of sight by up to
+    the half field of view, as in a real image of an object off the image centre.)"""
     lo, hi = np.sin(np.radians(HEMISPHERE_ELEVATION_DEG))
     el = np.arcsin(rng.uniform(lo, hi))
     az = rng.uniform(0.0, 2.0 * np.pi)

@@ -1,0 +1,63 @@
+"""bench/marn_learnability.py and bench/ppn_learnability.py end to end on the tiny test
+dataset: they train (the nets change), score held-out images at step 0 and at the end, and
+write the JSON that bench/NOTES.md quotes, with the numbers at initialisation that the nets'
+heads fix (MARN's zero-initialised pose head: the identity update, ratio 1; PPN's: a nearly
+flat confidence of 0.5)."""
+
+import json
+
+import numpy as np
+from conftest import dataset_overrides
+
+from bench import marn_learnability, ppn_learnability
+
+STEPS = 3
+
+
+def _common(root, out) -> list[str]:
+    return [
+        "--config", "configs/tiny", "--steps", str(STEPS), "--score", "test",
+        "--score-images", "2", "--score-every", str(STEPS), "--window", "1", "--out", str(out),
+        *dataset_overrides(root), "data.num_workers=0", "loss.num_points=200",
+        f"train.steps={STEPS}",
+    ]  # fmt: skip
+
+
+def test_marn_learnability_trains_and_scores(tiny_dataset_root, tmp_path):
+    out = tmp_path / "marn.json"
+    marn_learnability.main(
+        [
+            *_common(tiny_dataset_root, out),
+            "--iterations",
+            "2",
+            "model.variant=1",
+            "loss.flow_weight=0",
+        ]  # fmt: skip
+    )
+    d = json.loads(out.read_text())
+    assert d["meta"]["score"] == "test" and d["meta"]["cfg"]["train"]["marn_gt_fraction"] == 1.0
+    first, last = d["scores"][0], d["scores"][-1]
+    assert (first["steps"], last["steps"]) == (0, STEPS) and first["instances"] >= 1
+    # the identity update: refinement moves nothing yet (up to float32 rounding of the update)
+    np.testing.assert_allclose(first["ratio"], 1.0, atol=1e-5)
+    assert len(first["add_s_acc"]) == 3 and len(first["lateral_pct"]) == 3  # input + 2 its.
+    assert np.max(np.abs(np.subtract(last["ratio"], 1.0))) > 1e-4  # the Adam steps moved MARN
+    assert np.all(np.isfinite(last["ratio"]))
+    assert [r["steps"] for r in d["rows"]] == list(range(1, STEPS + 1))
+    for r in d["rows"]:
+        assert r["L_ref"] > 0 and r["L_ref_input"] > 0 and np.isfinite(r["L_total"])
+
+
+def test_ppn_learnability_trains_and_scores(tiny_dataset_root, tmp_path):
+    out = tmp_path / "ppn.json"
+    ppn_learnability.main(_common(tiny_dataset_root, out))
+    d = json.loads(out.read_text())
+    assert d["meta"]["cfg"]["train"]["train_iterations"] == 0  # PPN alone
+    first, last = d["scores"][0], d["scores"][-1]
+    assert (first["steps"], last["steps"]) == (0, STEPS) and first["instances"] >= 1
+    np.testing.assert_allclose([first["conf_obj"], first["conf_bg"]], 0.5, atol=1e-2)
+    assert last["conf_obj"] != first["conf_obj"]  # trained
+    for k in ("top1", "recall", "cell_add_s", "det_add_s"):
+        assert 0.0 <= last[k] <= 100.0
+    assert [r["steps"] for r in d["rows"]] == list(range(1, STEPS + 1))
+    assert all(r["L_pose"] > 0 and r["L_conf"] > 0 for r in d["rows"])
