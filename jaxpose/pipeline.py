@@ -364,7 +364,7 @@ def iteration_zooms(cfg: Config, iterations: int) -> jax.Array | None:
     `pipeline.zoom_later` for the others; None where every iteration uses the config's one
     (fixed crops, `zoom_later` 0 or equal to `zoom`), which keeps the zoom a static number."""
     p = cfg.pipeline
-    if p.crop_mode != "zoom" or p.zoom_later <= 0 or p.zoom_later == p.zoom:
+    if p.crop_mode != "zoom" or p.zoom_later <= 0 or p.zoom_later == p.zoom or iterations < 1:
         return None
     return jnp.array([p.zoom] + [p.zoom_later] * (iterations - 1), jnp.float32)
 

@@ -315,6 +315,8 @@ def test_zoom_later_gives_the_later_iterations_their_window(setup):
     np.testing.assert_allclose(both.t_iters[:, 2], second.t_iters[:, 1], atol=1e-5)
     np.testing.assert_allclose(both.R_iters[:, 2], second.R_iters[:, 1], atol=1e-5)
     np.testing.assert_allclose(both.records.real[1], second.records.real[0], atol=1e-5)
+    none = run(0, R0, t0, **{"pipeline.zoom_later": 1.0})  # no iteration: the input pose
+    np.testing.assert_array_equal(none.t_iters[:, 0], np.asarray(t0).reshape(1, 3))
 
     # the scale of each window from the pose it started at, in float64
     m = objects.meshes
