@@ -36,6 +36,7 @@ over the ideal depth update's size and the rotation error over the ideal rotatio
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -206,6 +207,7 @@ def main(argv=None) -> None:
     # which a later run with L_flow may read
     keep_flow = bool(a.flow_weight) or a.tuples is not None
 
+    @functools.cache  # one compiled cut per factor: the training and validation tuples share it
     def make_cut(only: str | None):
         return compile_options.jit(lambda batch, key: cut(batch, key, only))
 
