@@ -84,7 +84,9 @@ def score_fn(model: PoseModel):
         conf_bg = others.max(-1)
         top1 = conf_obj > conf_bg
         # the pose at the oracle cell
-        R_c, t_c, _, _ = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
+        R_c, t_c, _, _ = ppn_pose_at_cells(
+            out, K_416, t_gt, obj_idx, model.cfg.model.ppn_allocentric
+        )
         c_pr, _ = geometry.center_from_translation(t_c, K_416[:, None])
         centre_px = jnp.linalg.norm(c_pr - c_gt, axis=-1)
         depth_pct = 100.0 * jnp.abs(t_c[..., 2] - t_gt[..., 2]) / jnp.maximum(t_gt[..., 2], 1e-6)

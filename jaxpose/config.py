@@ -37,6 +37,13 @@ class ModelConfig:
     variant: int = 4  # MARN ablation variant 1-4 (paper, Sec. ablation); 4 = production
     dtype: str = "float32"  # compute dtype of all conv nets: float32 | bfloat16
     depth_prior_m: float = 0.8  # PPN depth head: t_z = depth_prior_m * exp(raw)
+    # PPN rotation head: "quat" (the paper's quaternion) or "6d" (Zhou et al.'s continuous 6D
+    # representation, beyond the paper; `jaxpose.models.ppn`)
+    ppn_rotation: str = "quat"
+    # PPN's rotation as seen along the ray through the object's centre (allocentric, beyond the
+    # paper): a convolutional head sees the same appearance give the same output anywhere in
+    # the image (`geometry.ray_rotation`); False: in the camera frame (egocentric, the paper)
+    ppn_allocentric: bool = False
     reorg: str = "space_to_depth"  # passthrough layer: space_to_depth | darknet (C-trained YOLOv2)
 
 
@@ -197,6 +204,7 @@ _CHOICES = {
     "model.dtype": ("float32", "bfloat16"),
     "model.variant": (1, 2, 3, 4),
     "model.reorg": ("space_to_depth", "darknet"),
+    "model.ppn_rotation": ("quat", "6d"),
     "pipeline.crop_mode": ("fixed", "zoom"),
     "pipeline.pose_update": ("regress", "flow"),
     "data.dataset": ("synthetic", "lm", "lmo", "ycbv"),

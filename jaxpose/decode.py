@@ -29,7 +29,14 @@ from flax import struct
 from jax import Array
 from jax.typing import ArrayLike
 
-from jaxpose.geometry import project_box, quat_normalize, quat_to_rotmat, translation_from_center
+from jaxpose.geometry import (
+    project_box,
+    quat_normalize,
+    quat_to_rotmat,
+    ray_rotation,
+    rotmat_to_quat,
+    translation_from_center,
+)
 
 __all__ = [
     "PPN_INPUT",
@@ -154,15 +161,20 @@ def pose_at_cell(
     K_416: Array,
     S: int,
     image_size: int = PPN_INPUT,
+    allocentric: bool = False,
 ) -> tuple[Array, Array, Array]:
     """The pose that PPN's outputs gathered at cells give (the grid convention above).
 
     quat `(..., 4)` any scale, offset `(..., 2)` (x, y), t_z_m `(...)` metres, cell_ij `(..., 2)`
     int (row i, column j) of an S x S grid, K_416 `(..., 3, 3)`. Returns R `(..., 3, 3)`,
     t `(..., 3)` metres in the camera of K_416, and the centre `(..., 2)` in 416-image pixels.
+    allocentric: quat is the rotation seen along the ray through the centre (beyond the paper,
+    `model.ppn_allocentric`); R = `geometry.ray_rotation`(centre) R(quat) is then egocentric.
     """
     center = (cell_ij[..., ::-1].astype(offset.dtype) + offset) * (image_size / S)
     R = quat_to_rotmat(quat)
+    if allocentric:
+        R = ray_rotation(center, K_416) @ R
     t = translation_from_center(center, t_z_m, K_416)
     return R, t, center
 
@@ -176,6 +188,7 @@ def decode(
     nms_iou: float = 0.3,
     max_candidates: int = 256,
     image_size: int = PPN_INPUT,
+    allocentric: bool = False,
 ) -> Detections:
     """Detections from the PPN outputs.
 
@@ -190,6 +203,8 @@ def decode(
       max_candidates: the best-scoring candidates entering NMS (static; all of them if
         S * S * C is smaller). Candidates beyond it are dropped even if NMS would keep them.
       image_size: side of the network image, pixels.
+      allocentric: outputs["quat"] is allocentric (`pose_at_cell`); the detections' quat and R
+        are egocentric either way.
 
     Returns:
       `Detections` with leading shape (B, D), sorted by decreasing score among valid slots.
@@ -237,8 +252,17 @@ def decode(
         tz = f["t_z"][top]
         cell_ij = jnp.stack([row_all[top], col_all[top]], axis=-1)
         R, t, c = pose_at_cell(
-            q, f["offset"][top], tz, cell_ij, jnp.broadcast_to(K, (k, 3, 3)), S, image_size
+            q,
+            f["offset"][top],
+            tz,
+            cell_ij,
+            jnp.broadcast_to(K, (k, 3, 3)),
+            S,
+            image_size,
+            allocentric,
         )
+        if allocentric:
+            q = rotmat_to_quat(R)
         cls = cls_all[top]
         uv, _ = project_box(jnp.broadcast_to(K, (k, 3, 3)), R, t, corners[cls])
         box = jnp.concatenate([jnp.min(uv, axis=-2), jnp.max(uv, axis=-2)], axis=-1)

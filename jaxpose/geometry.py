@@ -37,6 +37,8 @@ __all__ = [
     "quat_multiply",
     "quat_normalize",
     "quat_to_rotmat",
+    "ray_rotation",
+    "rot6d_to_rotmat",
     "rotation_error_deg",
     "rotmat_to_quat",
     "safe_norm",
@@ -158,6 +160,37 @@ def rotmat_to_quat(R: ArrayLike) -> Array:
     return quat_normalize(q)
 
 
+def rot6d_to_rotmat(x: ArrayLike) -> Array:
+    """Rotation matrix `(..., 3, 3)` of the continuous 6D representation `(..., 6)` (Zhou et
+    al., "On the Continuity of Rotation Representations in Neural Networks", CVPR 2019).
+
+    x = (a1, a2), two 3-vectors; Gram-Schmidt gives the matrix's first two columns
+    b1 = a1 / |a1|, b2 = (a2 - (b1 . a2) b1) / |...|, and b3 = b1 x b2. Unlike a quaternion,
+    whose double cover forces a network that maps views to rotations to jump somewhere on
+    SO(3), this map has a continuous right inverse (x = the first two columns). Degenerate
+    inputs (a1 ~ 0, or a2 parallel to a1) fall back to the canonical axes: finite values and
+    gradients for any x, and x = (1, 0, 0, 0, 1, 0) is the identity.
+    """
+    x = _float(x)
+    _check_last("x", x, (6,))
+    a1, a2 = x[..., :3], x[..., 3:]
+    e1 = jnp.zeros_like(a1).at[..., 0].set(1.0)
+    e2 = jnp.zeros_like(a1).at[..., 1].set(1.0)
+
+    def unit(v, fallback):
+        sq = jnp.sum(v * v, axis=-1, keepdims=True)
+        small = sq < _TINY
+        return jnp.where(small, fallback, v) / jnp.sqrt(jnp.where(small, 1.0, sq))
+
+    b1 = unit(a1, e1)
+    # a fallback for b2 orthogonal to b1: e2 made orthogonal, or e1 when b1 is along e2
+    f = jnp.where(jnp.abs(b1[..., 1:2]) > 0.9, e1, e2)
+    f = unit(f - jnp.sum(b1 * f, axis=-1, keepdims=True) * b1, e2)
+    b2 = unit(a2 - jnp.sum(b1 * a2, axis=-1, keepdims=True) * b1, f)
+    b3 = jnp.cross(b1, b2)
+    return jnp.stack([b1, b2, b3], axis=-1)
+
+
 def quat_multiply(q1: ArrayLike, q2: ArrayLike) -> Array:
     """Hamilton product `(..., 4)` (w, x, y, z): R(q1 * q2) = R(q1) @ R(q2). Not normalised."""
     q1, q2 = _float(q1), _float(q2)
@@ -262,6 +295,29 @@ def transform_points(R: ArrayLike, t: ArrayLike, x: ArrayLike) -> Array:
 
 
 # ----------------------------------------------------------------------------- camera
+
+
+def ray_rotation(c_px: ArrayLike, K: ArrayLike) -> Array:
+    """The smallest rotation `(..., 3, 3)` that turns the optical axis onto the viewing ray
+    through the pixel c_px `(..., 2)` of K `(..., 3, 3)`.
+
+    An allocentric rotation R_allo (the object's rotation as seen along its own viewing ray,
+    the view a camera turned to look at it would have) is egocentric as
+    R_ego = ray_rotation(c, K) @ R_allo: an object's appearance depends on R_allo alone, up to
+    the turn of the camera, wherever it is in the image (Kundu et al., 3D-RCNN, CVPR 2018).
+    The rotation's axis lies in the image plane (e_z x ray); the principal point gives the
+    identity. Rays always point forward (z > 0), so Rodrigues' formula with 1 / (1 + cos)
+    stays finite.
+    """
+    c_px = _float(c_px)
+    _check_last("c_px", c_px, (2,))
+    ray = translation_from_center(c_px, jnp.ones(c_px.shape[:-1], c_px.dtype), K)  # z = 1
+    ray = ray / safe_norm(ray, axis=-1, keepdims=True)
+    v = jnp.stack([-ray[..., 1], ray[..., 0], jnp.zeros_like(ray[..., 0])], axis=-1)  # e_z x ray
+    vx = skew(v)
+    k = (1.0 / (1.0 + ray[..., 2]))[..., None, None]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=ray.dtype), vx.shape)
+    return eye + vx + k * (vx @ vx)
 
 
 def project_points(K: ArrayLike, x_cam: ArrayLike, eps: float = DEPTH_EPS_M) -> tuple[Array, Array]:

@@ -34,7 +34,11 @@ from renderers import render
 
 
 def ppn_pose_at_cells(
-    out: dict[str, jax.Array], K_416: jax.Array, t_gt: jax.Array, obj_idx: jax.Array
+    out: dict[str, jax.Array],
+    K_416: jax.Array,
+    t_gt: jax.Array,
+    obj_idx: jax.Array,
+    allocentric: bool = False,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """PPN's pose at the cell responsible for each ground-truth instance.
 
@@ -42,6 +46,7 @@ def ppn_pose_at_cells(
     The responsible cell holds the projected object centre (`decode.center_to_cell`, the
     convention of the targets). Returns R (B, O, 3, 3), t (B, O, 3) in the camera of K_416
     (the input camera), and its parts: the centre (B, O, 2) px of the 416 input, t_z (B, O) m.
+    allocentric: PPN's quaternions are allocentric (`model.ppn_allocentric`).
     """
     s = out["conf"].shape[1]
     c_px, _ = geometry.center_from_translation(t_gt, K_416[:, None])
@@ -51,7 +56,9 @@ def ppn_pose_at_cells(
     quat = out["quat"][b, i, j, obj_idx].astype(jnp.float32)
     offset = out["offset"][b, i, j, obj_idx].astype(jnp.float32)
     t_z = out["t_z_m"][b, i, j, obj_idx].astype(jnp.float32)
-    R, t, center = decode.pose_at_cell(quat, offset, t_z, cell_ij, K_416[:, None], s, PPN_INPUT)
+    R, t, center = decode.pose_at_cell(
+        quat, offset, t_z, cell_ij, K_416[:, None], s, PPN_INPUT, allocentric
+    )
     return R, t, center, t_z
 
 
@@ -193,7 +200,9 @@ def compute_losses(
     if ppn:
         image_416, K_416 = prepare_ppn_input(images, K)
         out, ppn_vars = _apply_train(model.ppn, variables["ppn"], image_416, train)
-        R_ppn, t_ppn, c_ppn, z_ppn = ppn_pose_at_cells(out, K_416, t_gt, obj_idx)
+        R_ppn, t_ppn, c_ppn, z_ppn = ppn_pose_at_cells(
+            out, K_416, t_gt, obj_idx, cfg.model.ppn_allocentric
+        )
         terms["pose"], pose_parts = ppn_pose_loss(
             R_ppn, t_ppn, c_ppn, z_ppn, K_416, R_gt, t_gt, points, symmetric, valid, cfg
         )

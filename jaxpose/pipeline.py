@@ -80,6 +80,7 @@ class PoseModel:
             dtype=self.compute_dtype,
             depth_prior_m=m.depth_prior_m,
             reorg=m.reorg,
+            rotation=m.ppn_rotation,
         )
 
     @property
@@ -449,6 +450,7 @@ def detect(
         max_detections=p.max_detections,
         conf_threshold=p.conf_threshold,
         nms_iou=p.nms_iou,
+        allocentric=model.cfg.model.ppn_allocentric,
     )
 
 

@@ -57,6 +57,7 @@ def test_cpu_config_is_tiny_trained_longer():
         ("model.dtype=float16", r"model.dtype: must be one of \('float32', 'bfloat16'\)"),
         ("model.variant=5", r"model.variant: must be one of \(1, 2, 3, 4\), got 5"),
         ("pipeline.crop_size=100", "pipeline.crop_size must be a multiple of 64, got 100"),
+        ("model.ppn_rotation=euler", r"model.ppn_rotation: must be one of \('quat', '6d'\)"),
         ("data.synthetic_rotations=upright", r"data.synthetic_rotations: must be one of"),
         ("pipeline.zoom_later=-1", r"pipeline.zoom_later must be 0 .* got -1.0 with 'zoom'"),
         ("train.batch_size=0", "train.batch_size must be >= 1"),

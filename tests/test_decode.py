@@ -16,7 +16,7 @@ K = np.array([[400.0, 0.0, 207.5], [0.0, 410.0, 205.0], [0.0, 0.0, 1.0]], np.flo
 HALF = np.array([[0.09, 0.08, 0.06], [0.05, 0.12, 0.08]], np.float32)  # per-class half sizes
 
 # One compile shared by the tests (same shapes; threshold and IoU are traced).
-decode_jit = jax.jit(D.decode, static_argnames=("max_detections", "max_candidates"))
+decode_jit = jax.jit(D.decode, static_argnames=("max_detections", "max_candidates", "allocentric"))
 
 
 def _corners(half=HALF):
@@ -42,7 +42,16 @@ def _np_iou(a, b):
     return inter / union if union > 0 else 0.0
 
 
-def _np_decode(out, K, corners, max_det, thr, iou_thr, image_size=416):
+def _np_ray_rotation(c, K):
+    """float64: Rodrigues about e_z x ray by the angle between the optical axis and the ray."""
+    r = np.linalg.solve(K, [c[0], c[1], 1.0])
+    r /= np.linalg.norm(r)
+    axis = np.cross([0.0, 0.0, 1.0], r)
+    n = np.linalg.norm(axis)
+    return Rotation.from_rotvec(axis / max(n, 1e-300) * np.arccos(r[2])).as_matrix()
+
+
+def _np_decode(out, K, corners, max_det, thr, iou_thr, image_size=416, allocentric=False):
     """Plain loops: every cell/class candidate, greedy NMS per class, first max_det."""
     results = []
     b_, s_, _, c_ = out["conf"].shape
@@ -61,6 +70,8 @@ def _np_decode(out, K, corners, max_det, thr, iou_thr, image_size=416):
                     t = np.array([(cx - K[0, 2]) * tz / K[0, 0], (cy - K[1, 2]) * tz / K[1, 1], tz])
                     q = out["quat"][b, i, j, c].astype(np.float64)
                     R = Rotation.from_quat(q[[1, 2, 3, 0]]).as_matrix()
+                    if allocentric:
+                        R = _np_ray_rotation((cx, cy), K) @ R
                     x = corners[c].astype(np.float64) @ R.T + t
                     uv = (x @ K.T)[:, :2] / x[:, 2:]
                     box = np.concatenate([uv.min(0), uv.max(0)])
@@ -108,6 +119,23 @@ def test_decode_matches_brute_force_nms(seed, thr):
     # The case must exercise suppression (otherwise it could not catch an NMS bug).
     full = _np_decode(out, K.astype(np.float64), _corners(), 10_000, thr, 0.3)
     assert any(len(kept) < n for kept, n in full)
+
+
+def test_allocentric_quaternions_decode_to_egocentric_poses():
+    out = _outputs(4)
+    Kb = np.broadcast_to(K, (B, 3, 3))
+    kw = dict(max_detections=DMAX, conf_threshold=0.3, nms_iou=0.3, max_candidates=256)
+    det = decode_jit(out, Kb, _corners(), allocentric=True, **kw)
+    ref = _np_decode(out, K.astype(np.float64), _corners(), DMAX, 0.3, 0.3, allocentric=True)
+    _assert_matches(det, ref)
+    # the detections' quaternion is that of their (egocentric) R
+    valid = np.asarray(det.valid)
+    q = np.asarray(det.quat, np.float64)[valid]
+    R_q = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+    np.testing.assert_allclose(R_q, np.asarray(det.R)[valid], atol=1e-5)
+    # off-centre cells turn the rotation, so the two readings differ
+    ego = decode_jit(out, Kb, _corners(), **kw)
+    assert not np.allclose(np.asarray(ego.R)[valid], np.asarray(det.R)[valid], atol=1e-2)
 
 
 def test_more_slots_than_survivors_and_iou_threshold_effect():

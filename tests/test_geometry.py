@@ -92,6 +92,49 @@ def test_rotmat_to_quat_float32_identity_and_half_turns():
     np.testing.assert_allclose(np.abs(q), ref, atol=1e-4)
 
 
+def _np_gram_schmidt(x):
+    """float64 reference of the 6D representation: columns a1 / |a1|, the rest of a2, b1 x b2."""
+    a1, a2 = x[..., :3], x[..., 3:]
+    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
+    r = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
+    b2 = r / np.linalg.norm(r, axis=-1, keepdims=True)
+    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+
+
+def test_rot6d_to_rotmat_matches_gram_schmidt_and_inverts_the_first_two_columns():
+    x = RNG.normal(size=(4, 5, 6))
+    R = np.asarray(g.rot6d_to_rotmat(x), np.float64)
+    np.testing.assert_allclose(R, _np_gram_schmidt(x), atol=2e-6)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
+    # the continuous right inverse: a rotation's first two columns give it back, at any scale
+    Rs = Rotation.random(7, random_state=3).as_matrix()
+    x6 = np.concatenate([3.0 * Rs[..., 0], 0.5 * Rs[..., 1] + 0.2 * Rs[..., 0]], -1)
+    np.testing.assert_allclose(g.rot6d_to_rotmat(x6), Rs, atol=2e-6)
+    np.testing.assert_allclose(g.rot6d_to_rotmat(np.array([1.0, 0, 0, 0, 1, 0])), np.eye(3))
+
+
+def test_rot6d_to_rotmat_degenerate_inputs_stay_rotations_with_finite_gradients():
+    cases = jnp.asarray(
+        [
+            [0.0, 0, 0, 0, 0, 0],  # all zero
+            [0.0, 0, 0, 0, 2, 0],  # a1 zero
+            [0.0, 3, 0, 0, 1, 0],  # a2 parallel to a1 (along e2)
+            [1.0, 0, 0, -2, 0, 0],  # a2 parallel to a1 (along e1)
+        ]
+    )
+    R = np.asarray(g.rot6d_to_rotmat(cases), np.float64)
+    np.testing.assert_allclose(
+        np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-6
+    )
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
+    grad = jax.jit(
+        jax.vmap(jax.grad(lambda v: jnp.sum(g.rot6d_to_rotmat(v) * jnp.arange(9.0).reshape(3, 3))))
+    )(cases)
+    assert all_finite(grad)
+    with pytest.raises(ValueError, match="x"):
+        g.rot6d_to_rotmat(np.zeros((2, 4)))
+
+
 def test_quat_multiply_matches_matrix_product():
     q1, q2 = _quats(32), _quats(32)
     with jax.enable_x64(True):
@@ -208,6 +251,25 @@ def test_translation_from_center_inverts_projection_with_skew():
     with jax.enable_x64(True):
         t_back = g.translation_from_center(jnp.asarray(_np_project(K, t)), t[:, 2], K)
     np.testing.assert_allclose(np.asarray(t_back), t, atol=1e-12)
+
+
+def test_ray_rotation_turns_the_optical_axis_onto_the_ray_by_the_smallest_rotation():
+    K = _K(s=0.5)
+    c = np.array([[K[0, 2], K[1, 2]], [600.0, 40.0], [5.0, 470.0], [300.0, 400.0]])
+    R = np.asarray(g.ray_rotation(c, K), np.float64)
+    ray = np.linalg.solve(K, np.c_[c, np.ones(len(c))].T).T
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    # float64 reference: Rodrigues about e_z x ray by the angle between them
+    ref = []
+    for r in ray:
+        axis = np.cross([0.0, 0.0, 1.0], r)
+        n = np.linalg.norm(axis)
+        rotvec = np.zeros(3) if n < 1e-12 else axis / n * np.arccos(np.clip(r[2], -1, 1))
+        ref.append(Rotation.from_rotvec(rotvec).as_matrix())
+    np.testing.assert_allclose(R, np.stack(ref), atol=1e-6)
+    np.testing.assert_allclose(R[:, :, 2], ray, atol=1e-6)
+    np.testing.assert_allclose(R[0], np.eye(3), atol=1e-6)  # the principal point
+    assert g.ray_rotation(np.zeros((2, 5, 2)), K[None, None]).shape == (2, 5, 3, 3)
 
 
 def test_box_corners_and_projection():
@@ -367,6 +429,8 @@ def test_gradients_match_finite_differences():
             g.center_from_translation(t, K)[0] * 1e-2,
             g.rotation_error_deg(R, Rq) * 1e-2,
             g.axis_angle_to_rotmat(q[:, 1:]),
+            g.rot6d_to_rotmat(jnp.concatenate([q, q[:, :2] ** 2], axis=-1)),
+            g.ray_rotation(t[:, :2] * 300 + 300, K),
             *g.marn_update(R, t, q, dc, dtz, K),
             g.intrinsics_for_resize(K, (480, 640), (416, 416)),
             g.intrinsics_for_crop(K, dc),

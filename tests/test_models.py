@@ -137,6 +137,41 @@ def test_darknet_backbone_and_ppn_shapes():
     assert np.all(np.asarray(out["t_z_m"]) > 0)
 
 
+def test_ppn_6d_rotation_head_gives_the_quaternion_of_its_gram_schmidt_rotation():
+    from scipy.spatial.transform import Rotation
+
+    x = _images(2, 64, 64)
+    net = PPN(num_classes=3, width=1 / 32, rotation="6d")
+    variables = _init(net, x)
+    assert variables["params"]["block_a"]["out"]["kernel"].shape[-1] == 6 * 3
+    apply = jax.jit(net.apply)
+    out = apply(variables, x)
+    assert out["quat"].shape == (2, 2, 2, 3, 4)
+    assert np.all(np.asarray(out["quat"])[..., 0] > 0.9)  # near identity at initialisation
+    # a zero kernel leaves the bias: each class's 6D vector, turned into a rotation in float64
+    raw = np.random.default_rng(0).normal(size=(3, 6))
+    params = jax.tree.map(lambda a: a, variables["params"])
+    head = params["block_a"]["out"]
+    params["block_a"]["out"] = {
+        "kernel": jnp.zeros_like(head["kernel"]),
+        "bias": jnp.asarray(raw.reshape(-1), jnp.float32),
+    }
+    q = np.asarray(apply({**variables, "params": params}, x)["quat"], np.float64)
+    a1, a2 = raw[:, :3], raw[:, 3:]
+    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
+    b2 = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
+    b2 /= np.linalg.norm(b2, axis=-1, keepdims=True)
+    R_ref = np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+    R = Rotation.from_quat(q.reshape(-1, 4)[:, [1, 2, 3, 0]]).as_matrix().reshape(2, 2, 2, 3, 3, 3)
+    np.testing.assert_allclose(R, np.broadcast_to(R_ref, R.shape), atol=1e-5)
+    # all-zero head: the identity, finite
+    params["block_a"]["out"] = jax.tree.map(jnp.zeros_like, head)
+    q0 = np.asarray(apply({**variables, "params": params}, x)["quat"])
+    np.testing.assert_allclose(q0, np.broadcast_to([1.0, 0, 0, 0], q0.shape), atol=1e-6)
+    with pytest.raises(ValueError, match="rotation"):
+        PPN(num_classes=3, width=1 / 32, rotation="euler").init(jax.random.key(0), x)
+
+
 def test_darknet_batch_norm_train_matches_darknet():
     x = np.random.default_rng(0).normal(1.0, 2.0, (2, 3, 5, 4)).astype(np.float32)
     bn = DarknetBatchNorm()

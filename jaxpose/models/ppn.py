@@ -6,6 +6,9 @@ on the 13 x 13 x 1024 backbone features, blocks not sharing weights (three task-
 decoders as in the paper's figure). Output convs per grid cell and class:
   A: 4 C  quaternion (w, x, y, z), returned normalised (q / sqrt(|q|^2 + 1e-12), finite for
      any q); bias (1, 0, 0, 0) and a small kernel so the first prediction is near identity.
+     With rotation="6d" (beyond the paper): 6 C numbers, Zhou et al.'s continuous 6D
+     representation (`geometry.rot6d_to_rotmat`), bias (1, 0, 0, 0, 1, 0); the output is
+     still the unit quaternion of that rotation, so everything downstream is unchanged.
   B: 3 C  centre offset (2, sigmoid, in [0, 1], relative to the cell's top-left corner, in
      cells) and depth t_z_m = depth_prior_m * exp(clip(raw, -4, 4)) (always finite, > 0;
      the small kernel makes the initial t_z close to depth_prior_m).
@@ -19,6 +22,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from jaxpose.geometry import rot6d_to_rotmat, rotmat_to_quat
 from jaxpose.models.common import Dtype, batch_norm, check_images, conv, scaled
 from jaxpose.models.darknet import Darknet19Backbone
 
@@ -26,9 +30,19 @@ DEPTH_RAW_CLIP = 4.0
 _HEAD_INIT = nn.initializers.variance_scaling(0.01, "fan_in", "normal")
 
 
-def _identity_quat_bias(key, shape, dtype=jnp.float32):
-    del key
-    return jnp.tile(jnp.asarray([1.0, 0.0, 0.0, 0.0], dtype), shape[0] // 4)
+ROTATIONS = ("quat", "6d")  # the rotation head's output: a quaternion, or Zhou et al.'s 6D
+_IDENTITY = {"quat": (1.0, 0.0, 0.0, 0.0), "6d": (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)}
+
+
+def _identity_bias(rotation: str) -> nn.initializers.Initializer:
+    """Bias of the rotation head: the identity rotation for every class."""
+    value = _IDENTITY[rotation]
+
+    def init(key, shape, dtype=jnp.float32):
+        del key
+        return jnp.tile(jnp.asarray(value, dtype), shape[0] // len(value))
+
+    return init
 
 
 class DecoderBlock(nn.Module):
@@ -74,19 +88,26 @@ class PPN(nn.Module):
     dtype: Dtype = jnp.float32
     depth_prior_m: float = 1.0
     reorg: str = "space_to_depth"
+    rotation: str = "quat"  # the rotation head's output (ROTATIONS)
 
     @nn.compact
     def __call__(self, image_416: jax.Array, train: bool = False) -> dict[str, jax.Array]:
         check_images(image_416, "PPN input image_416", min_hw=32, multiple=32)
         if self.num_classes < 1:
             raise ValueError(f"PPN num_classes must be >= 1, got {self.num_classes}")
+        if self.rotation not in ROTATIONS:
+            raise ValueError(f"PPN rotation must be one of {ROTATIONS}, got {self.rotation!r}")
         c = self.num_classes
         f = Darknet19Backbone(self.width, self.dtype, self.reorg, name="backbone")(image_416, train)
         b, s_h, s_w, _ = f.shape
         block = lambda n, name, **kw: DecoderBlock(n, self.width, self.dtype, name=name, **kw)
-        q = block(4 * c, "block_a", bias_init=_identity_quat_bias)(f, train)
-        q = q.reshape(b, s_h, s_w, c, 4)
-        q = q / jnp.sqrt(jnp.sum(jnp.square(q), axis=-1, keepdims=True) + 1e-12)
+        n_rot = len(_IDENTITY[self.rotation])
+        a = block(n_rot * c, "block_a", bias_init=_identity_bias(self.rotation))(f, train)
+        a = a.reshape(b, s_h, s_w, c, n_rot)
+        if self.rotation == "6d":
+            q = rotmat_to_quat(rot6d_to_rotmat(a))
+        else:
+            q = a / jnp.sqrt(jnp.sum(jnp.square(a), axis=-1, keepdims=True) + 1e-12)
         tr = block(3 * c, "block_b")(f, train).reshape(b, s_h, s_w, c, 3)
         offset = jax.nn.sigmoid(tr[..., :2])
         t_z_m = self.depth_prior_m * jnp.exp(jnp.clip(tr[..., 2], -DEPTH_RAW_CLIP, DEPTH_RAW_CLIP))
