@@ -23,6 +23,7 @@ from jaxpose.objective import (
     device_batch,
     lambdas_for_epoch,
     marn_training_inputs,
+    ppn_pose_at_cells,
     ppn_pose_in_range,
     ppn_pose_loss,
 )
@@ -251,6 +252,48 @@ def test_ppn_pose_loss_disentangled_parts_match_numpy_back_projection():
             + want["depth"][valid].mean(),
             rtol=1e-9,
         )
+
+
+@pytest.mark.parametrize("allocentric", [False, True])
+def test_ppn_pose_at_cells_reads_the_responsible_cell(allocentric):
+    """The pose at each instance's responsible cell against float64 numpy: the cell of its
+    projected centre, eq. 1 for t, and with allocentric quaternions the rotation turned onto
+    the ray through the predicted centre (Rodrigues about e_z x ray). The cells are gathered in
+    float32."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(4)
+    B, S, C, O = 2, 13, 3, 2
+    out = {
+        "quat": rng.normal(size=(B, S, S, C, 4)),
+        "offset": rng.uniform(size=(B, S, S, C, 2)),
+        "t_z_m": rng.uniform(0.5, 1.2, (B, S, S, C)),
+        "conf": rng.uniform(size=(B, S, S, C)),
+    }
+    K = np.array([[[380.0, 0, 200], [0, 390, 215], [0, 0, 1]]] * B)
+    t_gt = np.concatenate([rng.uniform(-0.3, 0.3, (B, O, 2)), rng.uniform(0.6, 1.0, (B, O, 1))], -1)
+    obj_idx = rng.integers(0, C, (B, O))
+    R, t, center, t_z = ppn_pose_at_cells(out, K, t_gt, obj_idx, allocentric)  # float32
+    cell = 416 / S
+    for b in range(B):
+        for o in range(O):
+            c_gt = t_gt[b, o, :2] / t_gt[b, o, 2] * K[b, [0, 1], [0, 1]] + K[b, :2, 2]
+            j, i = np.clip(np.floor(c_gt / cell), 0, S - 1).astype(int)
+            c = obj_idx[b, o]
+            c_px = (np.array([j, i]) + out["offset"][b, i, j, c]) * cell
+            z = out["t_z_m"][b, i, j, c]
+            ray = np.linalg.solve(K[b], [*c_px, 1.0])
+            np.testing.assert_allclose(center[b, o], c_px, rtol=1e-6)
+            np.testing.assert_allclose(t[b, o], ray * z, rtol=1e-6)
+            np.testing.assert_allclose(t_z[b, o], z, rtol=1e-6)
+            q = out["quat"][b, i, j, c]
+            R_ref = Rotation.from_quat(q[[1, 2, 3, 0]]).as_matrix()
+            if allocentric:
+                r = ray / np.linalg.norm(ray)
+                axis = np.cross([0.0, 0.0, 1.0], r)
+                turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.arccos(r[2]))
+                R_ref = turn.as_matrix() @ R_ref
+            np.testing.assert_allclose(R[b, o], R_ref, atol=1e-6)
 
 
 def test_ppn_poses_enter_marn_training_only_within_the_perturbation_range():
