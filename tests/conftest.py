@@ -258,6 +258,19 @@ def all_finite(tree) -> bool:
     )
 
 
+def np_ray_rotation(c_px, K) -> np.ndarray:
+    """float64 reference of `geometry.ray_rotation` for one pixel c_px (2,) of K (3, 3):
+    Rodrigues about e_z x ray by the angle between the optical axis and the ray."""
+    from scipy.spatial.transform import Rotation
+
+    r = np.linalg.solve(np.asarray(K, np.float64), [c_px[0], c_px[1], 1.0])
+    r /= np.linalg.norm(r)
+    axis = np.cross([0.0, 0.0, 1.0], r)
+    n = np.linalg.norm(axis)
+    rotvec = np.zeros(3) if n < 1e-12 else axis / n * np.arccos(np.clip(r[2], -1.0, 1.0))
+    return Rotation.from_rotvec(rotvec).as_matrix()
+
+
 def pytest_configure(config):
     """Share compiled programs between this process and the training subprocesses of the tests
     (kill / resume runs compile the same step): JAX's persistent compilation cache, in a folder

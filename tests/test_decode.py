@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import all_finite
+from conftest import all_finite, np_ray_rotation
 from scipy.spatial.transform import Rotation
 
 from jaxpose import decode as D
@@ -42,15 +42,6 @@ def _np_iou(a, b):
     return inter / union if union > 0 else 0.0
 
 
-def _np_ray_rotation(c, K):
-    """float64: Rodrigues about e_z x ray by the angle between the optical axis and the ray."""
-    r = np.linalg.solve(K, [c[0], c[1], 1.0])
-    r /= np.linalg.norm(r)
-    axis = np.cross([0.0, 0.0, 1.0], r)
-    n = np.linalg.norm(axis)
-    return Rotation.from_rotvec(axis / max(n, 1e-300) * np.arccos(r[2])).as_matrix()
-
-
 def _np_decode(out, K, corners, max_det, thr, iou_thr, image_size=416, allocentric=False):
     """Plain loops: every cell/class candidate, greedy NMS per class, first max_det."""
     results = []
@@ -71,7 +62,7 @@ def _np_decode(out, K, corners, max_det, thr, iou_thr, image_size=416, allocentr
                     q = out["quat"][b, i, j, c].astype(np.float64)
                     R = Rotation.from_quat(q[[1, 2, 3, 0]]).as_matrix()
                     if allocentric:
-                        R = _np_ray_rotation((cx, cy), K) @ R
+                        R = np_ray_rotation((cx, cy), K) @ R
                     x = corners[c].astype(np.float64) @ R.T + t
                     uv = (x @ K.T)[:, :2] / x[:, 2:]
                     box = np.concatenate([uv.min(0), uv.max(0)])

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import all_finite
+from conftest import all_finite, np_ray_rotation
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
@@ -259,13 +259,7 @@ def test_ray_rotation_turns_the_optical_axis_onto_the_ray_by_the_smallest_rotati
     R = np.asarray(g.ray_rotation(c, K), np.float64)
     ray = np.linalg.solve(K, np.c_[c, np.ones(len(c))].T).T
     ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-    # float64 reference: Rodrigues about e_z x ray by the angle between them
-    ref = []
-    for r in ray:
-        axis = np.cross([0.0, 0.0, 1.0], r)
-        n = np.linalg.norm(axis)
-        rotvec = np.zeros(3) if n < 1e-12 else axis / n * np.arccos(np.clip(r[2], -1, 1))
-        ref.append(Rotation.from_rotvec(rotvec).as_matrix())
+    ref = [np_ray_rotation(ci, K) for ci in c]  # float64 Rodrigues
     np.testing.assert_allclose(R, np.stack(ref), atol=1e-6)
     np.testing.assert_allclose(R[:, :, 2], ray, atol=1e-6)
     np.testing.assert_allclose(R[0], np.eye(3), atol=1e-6)  # the principal point

@@ -12,7 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from conftest import REPO, run_on_two_devices, subprocess_env, train_overrides
+from conftest import (
+    REPO,
+    np_ray_rotation,
+    run_on_two_devices,
+    subprocess_env,
+    train_overrides,
+)
 
 from jaxpose.checkpoints import create_train_state, init_key, make_optimizer, params_of
 from jaxpose.config import load_config, override
@@ -289,10 +295,7 @@ def test_ppn_pose_at_cells_reads_the_responsible_cell(allocentric):
             q = out["quat"][b, i, j, c]
             R_ref = Rotation.from_quat(q[[1, 2, 3, 0]]).as_matrix()
             if allocentric:
-                r = ray / np.linalg.norm(ray)
-                axis = np.cross([0.0, 0.0, 1.0], r)
-                turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.arccos(r[2]))
-                R_ref = turn.as_matrix() @ R_ref
+                R_ref = np_ray_rotation(c_px, K[b]) @ R_ref
             np.testing.assert_allclose(R[b, o], R_ref, atol=1e-6)
 
 
