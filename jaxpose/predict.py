@@ -281,16 +281,38 @@ def _label(
     color,
     scale: float = 0.35,
     background: tuple[int, int, int] | None = None,
-) -> None:
+    avoid: list[tuple[int, int, int, int]] | None = None,
+) -> tuple[int, int, int, int]:
     """Text with its baseline at xy (kept inside the image); on a filled `background` box, so
-    it reads on any image."""
+    it reads on any image. avoid: boxes (x0, y0, x1, y1) of labels already drawn; the text moves
+    up (then down) a line at a time until it covers none of them, and its box is appended.
+    Returns the box the text covers."""
     h, w = image.shape[:2]
     (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
     x = int(np.clip(xy[0], 1, max(w - tw - 1, 1)))
     y = int(np.clip(xy[1], th + 1, h - base - 1))
+
+    def box(y_):
+        return (x - 1, y_ - th - 1, x + tw, y_ + base)
+
+    def free(b):
+        return all(b[2] < a[0] or a[2] < b[0] or b[3] < a[1] or a[3] < b[1] for a in avoid)
+
+    if avoid:
+        step = th + base + 2
+        tries = [y - k * step for k in range(1, h // step + 1)] + [
+            y + k * step for k in range(1, h // step + 1)
+        ]
+        for y_ in [y, *(t for t in tries if th + 1 <= t <= h - base - 1)]:
+            if free(box(y_)):
+                y = y_
+                break
     if background is not None:
-        cv2.rectangle(image, (x - 1, y - th - 1), (x + tw, y + base), background, -1)
+        cv2.rectangle(image, box(y)[:2], box(y)[2:], background, -1)
     cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+    if avoid is not None:
+        avoid.append(box(y))
+    return box(y)
 
 
 def _font_scale(hw: tuple[int, ...]) -> float:
@@ -403,11 +425,12 @@ def draw_poses(
             draw_box(out, uv_k, valid_k, CYAN, thickness)
     for m in masks:
         draw_outline(out, m, GREEN, max(1, thickness // 2))
+    drawn: list[tuple[int, int, int, int]] = []  # labels never cover one another
     for k, (uv_k, valid_k) in enumerate(boxes):
         if labels is not None and valid_k.any():
             top = uv_k[valid_k]
             xy = _pt(top[np.argmin(top[:, 1])] - (0, 4))
-            _label(out, labels[k], xy, CYAN, font, background=LABEL_BACKGROUND)
+            _label(out, labels[k], xy, CYAN, font, background=LABEL_BACKGROUND, avoid=drawn)
     return out
 
 

@@ -262,6 +262,22 @@ def test_legend_bar_and_labels_on_black():
     assert (np.abs(patch - predict.CYAN).sum(-1) < 60).sum() > 20
 
 
+def test_labels_at_one_spot_do_not_cover_each_other():
+    image = np.full((80, 120, 3), 255, np.uint8)
+    drawn = []
+    boxes = [
+        predict._label(image, text, (20, 40), predict.CYAN, 0.4, background=(0, 0, 0), avoid=drawn)
+        for text in ("box 0.51", "box 0.50", "mug 0.33")
+    ]
+    assert drawn == boxes and boxes[0][1] < 40 < boxes[0][3]  # the first stays where asked
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1 :]:
+            assert a[2] < b[0] or b[2] < a[0] or a[3] < b[1] or b[3] < a[1], (a, b)
+        x0, y0, x1, y1 = a
+        patch = image[max(y0, 0) : y1 + 1, max(x0, 0) : x1 + 1].astype(int)
+        assert (np.abs(patch - predict.CYAN).sum(-1) < 60).sum() > 10  # each text is there
+
+
 def test_compose_strip_layout_and_tiles():
     n, s, maps = 2, 8, 3
     render = np.zeros((n, s, s, 3), np.float32)
