@@ -258,6 +258,17 @@ def all_finite(tree) -> bool:
     )
 
 
+def np_gram_schmidt(x) -> np.ndarray:
+    """float64 reference of `geometry.rot6d_to_rotmat`, x (..., 6) -> (..., 3, 3): columns
+    a1 / |a1|, the rest of a2 normalised, and their cross product."""
+    x = np.asarray(x, np.float64)
+    a1, a2 = x[..., :3], x[..., 3:]
+    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
+    r = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
+    b2 = r / np.linalg.norm(r, axis=-1, keepdims=True)
+    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+
+
 def np_ray_rotation(c_px, K) -> np.ndarray:
     """float64 reference of `geometry.ray_rotation` for one pixel c_px (2,) of K (3, 3):
     Rodrigues about e_z x ray by the angle between the optical axis and the ray."""

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import all_finite, np_ray_rotation
+from conftest import all_finite, np_gram_schmidt, np_ray_rotation
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
@@ -92,19 +92,10 @@ def test_rotmat_to_quat_float32_identity_and_half_turns():
     np.testing.assert_allclose(np.abs(q), ref, atol=1e-4)
 
 
-def _np_gram_schmidt(x):
-    """float64 reference of the 6D representation: columns a1 / |a1|, the rest of a2, b1 x b2."""
-    a1, a2 = x[..., :3], x[..., 3:]
-    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
-    r = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
-    b2 = r / np.linalg.norm(r, axis=-1, keepdims=True)
-    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
-
-
 def test_rot6d_to_rotmat_matches_gram_schmidt_and_inverts_the_first_two_columns():
     x = RNG.normal(size=(4, 5, 6))
     R = np.asarray(g.rot6d_to_rotmat(x), np.float64)
-    np.testing.assert_allclose(R, _np_gram_schmidt(x), atol=2e-6)
+    np.testing.assert_allclose(R, np_gram_schmidt(x), atol=2e-6)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
     # the continuous right inverse: a rotation's first two columns give it back, at any scale
     Rs = Rotation.random(7, random_state=3).as_matrix()

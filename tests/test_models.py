@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import np_gram_schmidt
 
 from jaxpose.models.common import MATMUL_CONV_MAX_PIXELS, cpu_conv
 from jaxpose.models.darknet import Darknet19Backbone, DarknetBatchNorm
@@ -157,11 +158,7 @@ def test_ppn_6d_rotation_head_gives_the_quaternion_of_its_gram_schmidt_rotation(
         "bias": jnp.asarray(raw.reshape(-1), jnp.float32),
     }
     q = np.asarray(apply({**variables, "params": params}, x)["quat"], np.float64)
-    a1, a2 = raw[:, :3], raw[:, 3:]
-    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
-    b2 = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
-    b2 /= np.linalg.norm(b2, axis=-1, keepdims=True)
-    R_ref = np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+    R_ref = np_gram_schmidt(raw)
     R = Rotation.from_quat(q.reshape(-1, 4)[:, [1, 2, 3, 0]]).as_matrix().reshape(2, 2, 2, 3, 3, 3)
     np.testing.assert_allclose(R, np.broadcast_to(R_ref, R.shape), atol=1e-5)
     # all-zero head: the identity, finite
