@@ -299,20 +299,16 @@ def _label(
         return all(b[2] < a[0] or a[2] < b[0] or b[3] < a[1] or a[3] < b[1] for a in avoid)
 
     if avoid:
-        step = th + base + 2
-        tries = [y - k * step for k in range(1, h // step + 1)] + [
-            y + k * step for k in range(1, h // step + 1)
-        ]
-        for y_ in [y, *(t for t in tries if th + 1 <= t <= h - base - 1)]:
-            if free(box(y_)):
-                y = y_
-                break
+        step, lines = th + base + 2, range(1, h // (th + base + 2) + 1)
+        shifts = [0, *(-k * step for k in lines), *(k * step for k in lines)]  # up, then down
+        y = next((y + d for d in shifts if th + 1 <= y + d <= h - base - 1 and free(box(y + d))), y)
+    b = box(y)
     if background is not None:
-        cv2.rectangle(image, box(y)[:2], box(y)[2:], background, -1)
+        cv2.rectangle(image, b[:2], b[2:], background, -1)
     cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
     if avoid is not None:
-        avoid.append(box(y))
-    return box(y)
+        avoid.append(b)
+    return b
 
 
 def _font_scale(hw: tuple[int, ...]) -> float:

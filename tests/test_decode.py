@@ -124,9 +124,16 @@ def test_allocentric_quaternions_decode_to_egocentric_poses():
     q = np.asarray(det.quat, np.float64)[valid]
     R_q = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
     np.testing.assert_allclose(R_q, np.asarray(det.R)[valid], atol=1e-5)
-    # off-centre cells turn the rotation, so the two readings differ
-    ego = decode_jit(out, Kb, _corners(), **kw)
-    assert not np.allclose(np.asarray(ego.R)[valid], np.asarray(det.R)[valid], atol=1e-2)
+    # off-centre cells turn the rotation: the same candidates read egocentrically differ
+    cells = np.asarray(det.cell_ij)[valid]
+    b_idx = np.nonzero(valid)[0]
+    args = [np.asarray(out[k])[b_idx, cells[:, 0], cells[:, 1], np.asarray(det.class_idx)[valid]]
+            for k in ("quat", "offset", "t_z_m")]  # fmt: skip
+    K_v = np.broadcast_to(K, (len(cells), 3, 3))
+    R_allo, _, _ = D.pose_at_cell(*args, cells, K_v, S, allocentric=True)
+    R_ego, _, _ = D.pose_at_cell(*args, cells, K_v, S)
+    np.testing.assert_allclose(R_allo, np.asarray(det.R)[valid], atol=1e-5)
+    assert not np.allclose(R_ego, R_allo, atol=1e-2)
 
 
 def test_more_slots_than_survivors_and_iou_threshold_effect():

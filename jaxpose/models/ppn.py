@@ -30,8 +30,9 @@ DEPTH_RAW_CLIP = 4.0
 _HEAD_INIT = nn.initializers.variance_scaling(0.01, "fan_in", "normal")
 
 
-ROTATIONS = ("quat", "6d")  # the rotation head's output: a quaternion, or Zhou et al.'s 6D
+# the rotation head's output (a quaternion, or Zhou et al.'s 6D) and its identity rotation
 _IDENTITY = {"quat": (1.0, 0.0, 0.0, 0.0), "6d": (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)}
+ROTATIONS = tuple(_IDENTITY)
 
 
 def _identity_bias(rotation: str) -> nn.initializers.Initializer:
