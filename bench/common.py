@@ -101,15 +101,34 @@ def add_learnability_args(parser: Any, score_every: int) -> None:
     parser.add_argument("--score-every", type=int, default=score_every)
     parser.add_argument("--score-images", type=int, default=32)
     parser.add_argument("--window", type=int, default=50, help="steps per training row")
+    parser.add_argument("--train-scenes", type=int, default=0, metavar="N",
+                        help="train on the first N scenes of the training split that the "
+                        "held-out ones leave (fewer views, the same held-out images; 0: "
+                        "all)")  # fmt: skip
     parser.add_argument("--out", default=None, help="JSON (default bench/results/...)")
     parser.add_argument("overrides", nargs="*", help="config overrides section.field=value")
+
+
+def first_scenes(dataset: Any, num_scenes: int) -> Any:
+    """The samples of the first `num_scenes` scene ids of `dataset` (all of them for 0 or for
+    at least its scene count): fewer views with the held-out scenes unchanged. Raises
+    ValueError for a negative count."""
+    from jaxpose.data.bop import hold_out_scenes
+
+    if num_scenes < 0:
+        raise ValueError(f"num_scenes: expected >= 0, got {num_scenes}")
+    n = len({s for s, _ in dataset.image_ids()})
+    if num_scenes == 0 or num_scenes >= n:
+        return dataset
+    return hold_out_scenes(dataset, n - num_scenes)[0]
 
 
 @dataclasses.dataclass
 class Learnability:
     """What a learnability bench trains and scores on: the objects and model of the config,
     the loader of fresh augmented training batches, the held-out batches of 4 images, the
-    step count (`--steps`, else the config's) and the steps per epoch."""
+    step count (`--steps`, else the config's), the steps per epoch and the batches of 4
+    training images (not augmented) that `--score-train` asks for (empty without it)."""
 
     objects: Any
     model: Any
@@ -118,15 +137,18 @@ class Learnability:
     n_steps: int
     steps_per_epoch: int
     meta: dict
+    train_score_batches: list = dataclasses.field(default_factory=list)
 
 
-def learnability_setup(cfg: Any, args: Any) -> Learnability:
+def learnability_setup(cfg: Any, args: Any, score_train: int = 0) -> Learnability:
     """The data of a learnability bench: `--score val` holds the last `--val-scenes` scenes of
     the training split out (training leaves them), `--score test` scores the test split;
-    `--score-images` of them, in order."""
+    `--score-images` of them, in order. `--train-scenes N` trains on the first N of the
+    remaining scenes; `score_train` training images, spread evenly over them and not
+    augmented, become `train_score_batches` (how well training fits what it saw)."""
     from jaxpose.checkpoints import total_steps
     from jaxpose.config import to_dict
-    from jaxpose.data.bop import hold_out_scenes
+    from jaxpose.data.bop import Subset, hold_out_scenes
     from jaxpose.data.datasets import build_datasets, make_augment
     from jaxpose.data.loader import Loader
     from jaxpose.objective import device_batch
@@ -138,20 +160,25 @@ def learnability_setup(cfg: Any, args: Any) -> Learnability:
         train_ds, score_ds = hold_out_scenes(train_ds, args.val_scenes)
     else:
         score_ds = test_ds
+    train_ds = first_scenes(train_ds, args.train_scenes)
     objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     loader = Loader(train_ds, cfg.train.batch_size, objects.num_classes, cfg.data.max_objects,
                     seed=cfg.train.seed, augment=make_augment(cfg),
                     num_workers=cfg.data.num_workers)  # fmt: skip
+
+    def batches(ds, n: int) -> list:  # the first n images of ds in batches of 4, in order
+        ordered = Loader(ds, 4, objects.num_classes, cfg.data.max_objects, seed=0,
+                         shuffle=False, num_workers=0, drop_last=False)  # fmt: skip
+        return [device_batch(b) for _, b in zip(range(-(-n // 4)), ordered, strict=False)]
+
     n_score = min(args.score_images, len(score_ds))
-    score_loader = Loader(score_ds, 4, objects.num_classes, cfg.data.max_objects, seed=0,
-                          shuffle=False, num_workers=0, drop_last=False)  # fmt: skip
-    score_batches = [
-        device_batch(b) for _, b in zip(range(-(-n_score // 4)), score_loader, strict=False)
-    ]
+    score_batches = batches(score_ds, n_score)
+    n_fit = min(score_train, len(train_ds))
+    fit_ds = Subset(train_ds, np.linspace(0, len(train_ds) - 1, n_fit).round().astype(int))
     steps_per_epoch = max(len(loader), 1)
     meta = {"config": args.config, "cfg": to_dict(cfg), "score": args.score,
-            "train_images": len(train_ds), "score_images": n_score,
+            "train_images": len(train_ds), "score_images": n_score, "score_train_images": n_fit,
             "backend": jax.default_backend(), "device": device_name(),
             "jax": jax.__version__}  # fmt: skip
     return Learnability(
@@ -162,6 +189,7 @@ def learnability_setup(cfg: Any, args: Any) -> Learnability:
         n_steps=args.steps or total_steps(cfg, steps_per_epoch),
         steps_per_epoch=steps_per_epoch,
         meta=meta,
+        train_score_batches=batches(fit_ds, n_fit) if n_fit else [],
     )
 
 

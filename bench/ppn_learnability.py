@@ -26,7 +26,11 @@ in inference mode, with numbers that take detection apart:
 
 `--precise-bn N` scores a second time with the batch-norm statistics recomputed for the
 current weights over N fixed training batches (`jaxpose.batch_stats`; JSON key "precise_bn"):
-the running averages lag weights that move fast.
+the running averages lag weights that move fast. `--score-train N` scores N training images
+as well (JSON key "train"): what training fits against what carries to unseen images.
+`--train-scenes N` trains on the first N of the training scenes that the held-out ones leave.
+`--fixed-batches N` trains on the same N batches at every step (a memorisation check) and
+scores them, as trained, under "train"; the rows give the training loss on them.
 
 Prints a row per training window and one per score, and writes JSON (rewritten after each
 score, so a run that is cut off keeps what it measured).
@@ -155,11 +159,18 @@ def main(argv=None) -> None:
     parser.add_argument("--precise-bn", type=int, default=0, metavar="N",
                         help="also score with batch-norm statistics recomputed for the current "
                         "weights over N training batches (jaxpose.batch_stats)")  # fmt: skip
+    parser.add_argument("--score-train", type=int, default=0, metavar="N",
+                        help="also score N training images, spread over its scenes and not "
+                        "augmented: how well training fits what it saw (JSON key "
+                        '"train")')  # fmt: skip
+    parser.add_argument("--fixed-batches", type=int, default=0, metavar="N",
+                        help="memorisation: train on the same N batches (drawn once) every "
+                        'step; JSON key "train" then scores those batches as trained')  # fmt: skip
     args = parser.parse_intermixed_args(argv)  # overrides may sit between options
     out = Path(args.out or f"bench/results/ppn_learnability_{jax.default_backend()}.json")
 
     cfg = load_config(args.config, [*args.overrides, "train.train_iterations=0"])
-    setup = learnability_setup(cfg, args)
+    setup = learnability_setup(cfg, args, score_train=args.score_train)
     objects, model, loader = setup.objects, setup.model, setup.loader
     score_batches, n_steps, steps_per_epoch = (
         setup.score_batches,
@@ -190,6 +201,13 @@ def main(argv=None) -> None:
     head = (f"{'top-1 %':>8} {'recall %':>8} {'conf obj':>8} {'conf bg':>8} {'cell px':>8} "
             f"{'depth %':>8} {'rot deg':>8} {'cell ADD':>8} {'det ADD':>8}")  # fmt: skip
 
+    fixed = []
+    if args.fixed_batches:  # the same batches every step: can PPN fit what it sees?
+        fixed_it = iter(loader)
+        fixed = [device_batch(next(fixed_it)) for _ in range(args.fixed_batches)]
+    fit_batches = fixed or setup.train_score_batches
+    fit_name = "the fixed training batches" if fixed else "training images"
+
     stats_batches = []
     if args.precise_bn:
         stats_it = iter(loader)
@@ -210,6 +228,9 @@ def main(argv=None) -> None:
         s = score(run, {**variables, "ppn": ppn}, objects, score_batches)
         s |= {"steps": i, "s": elapsed}
         text = f"  score @ {i:>5} ({s['instances']} inst, {args.score}):\n  {head}\n  {line(s)}"
+        if fit_batches:
+            s["train"] = score(run, {**variables, "ppn": ppn}, objects, fit_batches)
+            text += f"\n  {line(s['train'])}   ({fit_name}, {s['train']['instances']} inst)"
         if stats_batches:
             precise = precise_batch_stats(ppn_batch_stats, ppn, stats_batches)
             s["precise_bn"] = score(run, {**variables, "ppn": precise}, objects, score_batches)
@@ -224,13 +245,16 @@ def main(argv=None) -> None:
     do_score(0, 0.0)
     it, i = iter(loader), 0
     while i < n_steps and time.perf_counter() - t0 < 60 * args.minutes:
-        try:
-            batch = next(it)
-        except StopIteration:
-            it = iter(loader)
-            continue
+        if fixed:
+            batch = fixed[i % len(fixed)]
+        else:
+            try:
+                batch = device_batch(next(it))
+            except StopIteration:
+                it = iter(loader)
+                continue
         lambdas = lambdas_for_epoch(cfg, i // steps_per_epoch)
-        ppn, opt_state, terms = step(ppn, opt_state, device_batch(batch), lambdas)
+        ppn, opt_state, terms = step(ppn, opt_state, batch, lambdas)
         i += 1
         window.append({k: float(v) for k, v in terms.items()})
         if i % args.window == 0:

@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -47,19 +48,22 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxpose import compile_options, supervision
-from jaxpose.checkpoints import init_key
-from jaxpose.config import load_config, to_dict
-from jaxpose.data.bop import hold_out_scenes
-from jaxpose.data.datasets import build_datasets, make_augment
-from jaxpose.data.loader import Loader
-from jaxpose.data.targets import perturb_pose
-from jaxpose.geometry import quat_to_rotmat, rotation_error_deg
-from jaxpose.models.common import apply_module
-from jaxpose.objective import device_batch, rendered_true_flow, training_perturbation
-from jaxpose.objects import ObjectSet
-from jaxpose.pipeline import MAX_DZ_LOG, PoseModel, real_crops
-from renderers import render
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import first_scenes  # noqa: E402
+from jaxpose import compile_options, supervision  # noqa: E402
+from jaxpose.checkpoints import init_key  # noqa: E402
+from jaxpose.config import load_config, to_dict  # noqa: E402
+from jaxpose.data.bop import hold_out_scenes  # noqa: E402
+from jaxpose.data.datasets import build_datasets, make_augment  # noqa: E402
+from jaxpose.data.loader import Loader  # noqa: E402
+from jaxpose.data.targets import perturb_pose  # noqa: E402
+from jaxpose.geometry import quat_to_rotmat, rotation_error_deg  # noqa: E402
+from jaxpose.models.common import apply_module  # noqa: E402
+from jaxpose.objective import device_batch, rendered_true_flow, training_perturbation  # noqa: E402
+from jaxpose.objects import ObjectSet  # noqa: E402
+from jaxpose.pipeline import MAX_DZ_LOG, PoseModel, real_crops  # noqa: E402
+from renderers import render  # noqa: E402
 
 
 class PlainCNN(nn.Module):
@@ -197,8 +201,7 @@ def main(argv=None) -> None:
                 f"--train-scenes: expected 1 .. {n} (the split's scenes but one), "
                 f"got {a.train_scenes}"
             )
-        if a.train_scenes < n:
-            train_ds, _ = hold_out_scenes(train_ds, n - a.train_scenes)
+        train_ds = first_scenes(train_ds, a.train_scenes)
     objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
     model = PoseModel(cfg=cfg, num_classes=objects.num_classes)
     meshes = objects.meshes

@@ -2,9 +2,10 @@
 bench/flow_pose.py) against a float64 numpy computation of the same errors."""
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
-from bench.common import pose_error_parts, summarize_errors
+from bench.common import first_scenes, pose_error_parts, summarize_errors
 
 RNG = np.random.default_rng(3)
 
@@ -48,3 +49,28 @@ def test_error_parts_and_summary_match_numpy():
     np.testing.assert_allclose(s["lateral_pct"], 100 * want[..., 1].mean(1) / 0.2, rtol=1e-4)
     np.testing.assert_allclose(s["depth_pct"], 100 * want[..., 2].mean(1) / 0.2, rtol=1e-4)
     np.testing.assert_allclose(s["rot_deg"], want[..., 3].mean(1), atol=2e-2)
+
+
+class _Scenes:
+    """A dataset of (scene, image) ids whose samples are their own ids."""
+
+    def __init__(self, ids):
+        self.ids = ids
+
+    def image_ids(self):
+        return self.ids
+
+    def __len__(self):
+        return len(self.ids)
+
+    def __getitem__(self, i):
+        return self.ids[i]
+
+
+def test_first_scenes_keeps_the_first_scene_ids():
+    ds = _Scenes([(3, 0), (3, 1), (5, 0), (8, 0), (8, 1), (9, 0)])
+    two = first_scenes(ds, 2)
+    assert [two[i] for i in range(len(two))] == [(3, 0), (3, 1), (5, 0)]
+    assert first_scenes(ds, 0) is ds and first_scenes(ds, 4) is ds and first_scenes(ds, 7) is ds
+    with pytest.raises(ValueError, match="num_scenes"):
+        first_scenes(ds, -1)

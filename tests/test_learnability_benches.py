@@ -50,9 +50,13 @@ def test_marn_learnability_trains_and_scores(tiny_dataset_root, tmp_path):
 
 def test_ppn_learnability_trains_and_scores(tiny_dataset_root, tmp_path):
     out = tmp_path / "ppn.json"
-    ppn_learnability.main(_common(tiny_dataset_root, out))
+    ppn_learnability.main([*_common(tiny_dataset_root, out), "--score-train", "3"])
     d = json.loads(out.read_text())
     assert d["meta"]["cfg"]["train"]["train_iterations"] == 0  # PPN alone
+    # the training images scored beside the held-out ones, at every score
+    assert d["meta"]["score_train_images"] == 3
+    assert all(s["train"]["instances"] >= 1 for s in d["scores"])
+    assert d["scores"][-1]["train"]["conf_obj"] != d["scores"][0]["train"]["conf_obj"]
     first, last = d["scores"][0], d["scores"][-1]
     assert (first["steps"], last["steps"]) == (0, STEPS) and first["instances"] >= 1
     np.testing.assert_allclose([first["conf_obj"], first["conf_bg"]], 0.5, atol=1e-2)
@@ -61,3 +65,21 @@ def test_ppn_learnability_trains_and_scores(tiny_dataset_root, tmp_path):
         assert 0.0 <= last[k] <= 100.0
     assert [r["steps"] for r in d["rows"]] == list(range(1, STEPS + 1))
     assert all(r["L_pose"] > 0 and r["L_conf"] > 0 for r in d["rows"])
+
+
+def test_ppn_learnability_fixed_batches_fit_what_it_trains_on(tiny_dataset_root, tmp_path):
+    """--fixed-batches 1: every step sees one batch, which the "train" scores are of; 20 Adam
+    steps at 1e-3 on it lower L_pose (memorisation), which fresh batches need not do."""
+    out = tmp_path / "ppn_fixed.json"
+    steps = 20
+    args = _common(tiny_dataset_root, out)
+    args[args.index("--steps") + 1] = str(steps)
+    args[args.index("--score-every") + 1] = str(steps)
+    args[-1] = f"train.steps={steps}"
+    ppn_learnability.main([*args, "--fixed-batches", "1", "train.learning_rate=1e-3"])
+    d = json.loads(out.read_text())
+    assert d["meta"]["score_train_images"] == 0  # the fixed batch, not --score-train's images
+    first, last = d["scores"][0]["train"], d["scores"][-1]["train"]
+    assert first["instances"] == last["instances"] >= 1
+    rows = d["rows"]
+    assert np.mean([r["L_pose"] for r in rows[-5:]]) < np.mean([r["L_pose"] for r in rows[:5]])
