@@ -44,6 +44,12 @@ class ModelConfig:
     # paper): a convolutional head sees the same appearance give the same output anywhere in
     # the image (`geometry.ray_rotation`); False: in the camera frame (egocentric, the paper)
     ppn_allocentric: bool = False
+    # PPN's normalisation layers: "batch" (the paper's, what darknet weights hold) or "group"
+    # (GroupNorm, beyond the paper: batch 2's statistics are noisy, and with them the net
+    # computes another function in training than in inference; `jaxpose.models.common`)
+    ppn_norm: str = "batch"
+    # MARN's ResNet18 embedding's normalisation layers: "batch" (the paper's) or "group"
+    marn_norm: str = "batch"
     reorg: str = "space_to_depth"  # passthrough layer: space_to_depth | darknet (C-trained YOLOv2)
 
 
@@ -205,6 +211,8 @@ _CHOICES = {
     "model.variant": (1, 2, 3, 4),
     "model.reorg": ("space_to_depth", "darknet"),
     "model.ppn_rotation": ("quat", "6d"),
+    "model.ppn_norm": ("batch", "group"),
+    "model.marn_norm": ("batch", "group"),
     "pipeline.crop_mode": ("fixed", "zoom"),
     "pipeline.pose_update": ("regress", "flow"),
     "data.dataset": ("synthetic", "lm", "lmo", "ycbv"),

@@ -81,6 +81,7 @@ class PoseModel:
             depth_prior_m=m.depth_prior_m,
             reorg=m.reorg,
             rotation=m.ppn_rotation,
+            norm=m.ppn_norm,
         )
 
     @property
@@ -91,6 +92,7 @@ class PoseModel:
             pose_width=m.marn_pose_width or None,
             flow_width=m.marn_flow_width or None,
             flownet_batch_norm=m.flownet_batch_norm,
+            norm=m.marn_norm,
             d_em=m.d_em,
             num_attention_maps=m.num_attention_maps,
             variant=m.variant,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import np_gram_schmidt
 
-from jaxpose.models.common import MATMUL_CONV_MAX_PIXELS, cpu_conv
+from jaxpose.models.common import MATMUL_CONV_MAX_PIXELS, cpu_conv, group_count, group_norm
 from jaxpose.models.darknet import Darknet19Backbone, DarknetBatchNorm
 from jaxpose.models.flownet import FlowNetS
 from jaxpose.models.ppn import PPN
@@ -59,6 +59,24 @@ def test_resnet_embedding_shapes_and_modes():
     assert not np.allclose(updates["batch_stats"]["encoder"]["bn1"]["mean"], old)
     # BN in train mode uses batch statistics: the output differs from eval mode
     assert not np.allclose(y_train, y)
+
+
+def test_resnet_embedding_group_norm_is_the_same_in_training_and_inference():
+    x = _images(2, 64, 64)
+    net = ResNet18Embedding(width=1 / 16, d_em=8, norm="group")
+    variables = _init(net, x)
+    assert set(variables) == {"params"}  # no batch statistics
+    enc = variables["params"]["encoder"]
+    assert {"gn1", "conv1"} <= set(enc) and "bn1" not in enc
+    assert {"gn1", "gn2", "downsample_gn"} <= set(enc["layer2_0"])
+    assert "dec1_gn" in variables["params"]
+    y = jax.jit(net.apply)(variables, x)
+    mask = jnp.asarray([True, False])  # a padded sample changes nothing: no batch statistics
+    y_train = jax.jit(functools.partial(net.apply, train=True))(variables, x, mask=mask)
+    np.testing.assert_array_equal(y_train, y)
+    np.testing.assert_allclose(jax.jit(net.apply)(variables, x[1:]), y[1:], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="norm"):
+        ResNet18Embedding(width=1 / 16, d_em=8, norm="instance").init(jax.random.key(0), x)
 
 
 @pytest.mark.parametrize("batch_norm", [False, True])
@@ -167,6 +185,51 @@ def test_ppn_6d_rotation_head_gives_the_quaternion_of_its_gram_schmidt_rotation(
     np.testing.assert_allclose(q0, np.broadcast_to([1.0, 0, 0, 0], q0.shape), atol=1e-6)
     with pytest.raises(ValueError, match="rotation"):
         PPN(num_classes=3, width=1 / 32, rotation="euler").init(jax.random.key(0), x)
+
+
+def test_group_count_divides_and_keeps_four_channels_a_group():
+    for c in range(1, 300):
+        g = group_count(c)
+        assert c % g == 0 and 1 <= g <= 32, c
+        assert c // g >= 4 or g == 1, c
+        # the largest such divisor
+        assert not any(c % h == 0 and c // h >= 4 for h in range(g + 1, 33)), c
+    assert [group_count(c) for c in (2, 4, 8, 16, 64, 1024)] == [1, 1, 2, 4, 16, 32]
+
+
+def test_group_norm_matches_numpy():
+    x = np.random.default_rng(1).normal(2.0, 3.0, (2, 5, 4, 16)).astype(np.float32)
+    gn = group_norm(16, epsilon=1e-5, dtype=jnp.float32, name="gn")
+    variables = gn.init(jax.random.key(0), x)
+    assert set(variables) == {"params"}  # no batch statistics
+    y = np.asarray(gn.apply(variables, x))
+    g = x.astype(np.float64).reshape(2, 5, 4, 4, 4)  # 4 groups of 4 channels
+    mean = g.mean(axis=(1, 2, 4), keepdims=True)
+    var = g.var(axis=(1, 2, 4), keepdims=True)
+    np.testing.assert_allclose(y, ((g - mean) / np.sqrt(var + 1e-5)).reshape(x.shape), atol=1e-5)
+
+
+def test_ppn_group_norm_computes_the_same_function_in_training_and_inference():
+    x = _images(2, 64, 64)
+    net = PPN(num_classes=3, width=1 / 32, norm="group")
+    variables = _init(net, x)
+    assert set(variables) == {"params"}
+    names = set(variables["params"]["backbone"])
+    assert "gn0" in names and not any(n.startswith("bn") for n in names)
+    assert "gn0" in variables["params"]["block_a"]
+    out = jax.jit(net.apply)(variables, x)
+    out_train = jax.jit(functools.partial(net.apply, train=True))(variables, x)
+    for k in out:
+        np.testing.assert_array_equal(out[k], out_train[k])
+    # each image is normalised by its own statistics: one image alone gives the same output
+    one = jax.jit(net.apply)(variables, x[:1])
+    for k in out:
+        np.testing.assert_allclose(one[k], out[k][:1], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(out["quat"], axis=-1), 1.0, rtol=1e-5)
+    with pytest.raises(ValueError, match="norm"):
+        PPN(num_classes=3, width=1 / 32, norm="layer").init(jax.random.key(0), x)
+    with pytest.raises(ValueError, match="norm"):
+        Darknet19Backbone(1 / 32, norm="layer").init(jax.random.key(0), x)
 
 
 def test_darknet_batch_norm_train_matches_darknet():

@@ -625,3 +625,12 @@ def test_estimator_with_no_detection_and_nan_image(tiny_objects, random_variable
     assert not bool(poses.valid.any())
     np.testing.assert_array_equal(poses.score, 0.0)
     assert all_finite(poses)
+
+
+def test_norm_options_reach_the_nets():
+    """`model.ppn_norm` / `model.marn_norm` are what PoseModel builds its nets with."""
+    default = PoseModel(cfg=load_config("configs/tiny"), num_classes=2)
+    assert (default.ppn.norm, default.marn.norm) == ("batch", "batch")
+    cfg = load_config("configs/tiny", ["model.ppn_norm=group", "model.marn_norm=group"])
+    model = PoseModel(cfg=cfg, num_classes=2)
+    assert (model.ppn.norm, model.marn.norm) == ("group", "group")

@@ -1,5 +1,5 @@
 """Shared building blocks of the convolutional nets: channel scaling, padded convs, batch norm,
-and `apply_module`, a net's forward pass with its batch-statistics updates.
+group norm, and `apply_module`, a net's forward pass with its batch-statistics updates.
 
 Every net in `jaxpose.models` is NHWC, keeps its parameters in float32 and computes in `dtype`
 (float32 by default, bfloat16 as an option). Convolutions use explicit symmetric padding
@@ -143,6 +143,47 @@ def conv(
         conv_general_dilated=cpu_conv,
         name=name,
     )
+
+
+# the normalisation layers a net may use: "batch" (the papers' nets) or "group" (GroupNorm,
+# beyond the paper: no batch statistics, so training and inference compute the same function)
+NORMS = ("batch", "group")
+
+
+def group_count(channels: int) -> int:
+    """GroupNorm's group count for `channels`: the largest divisor of it that is at most 32
+    and leaves at least 4 channels a group (1 for 7 or fewer channels: LayerNorm over the
+    channels and pixels)."""
+    cap = max(1, min(32, channels // 4))
+    return max(g for g in range(1, cap + 1) if channels % g == 0)
+
+
+def group_norm(channels: int, *, epsilon: float, dtype: Dtype, name: str):
+    """Flax GroupNorm over `group_count(channels)` groups, scale and bias in float32; no
+    `batch_stats`: each sample is normalised by its own statistics, in training as in
+    inference (Wu & He 2018)."""
+    return nn.GroupNorm(
+        num_groups=group_count(channels),
+        epsilon=epsilon,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        name=name,
+    )
+
+
+def norm_layer(
+    kind: str, train: bool, channels: int, *, epsilon: float, momentum: float, dtype: Dtype,
+    name: str,
+):  # fmt: skip
+    """The normalisation layer that `kind` (NORMS) names, as f(x, mask=None): `batch_norm`
+    named `name`, or `group_norm` named with "bn" replaced by "gn" (so that no importer takes
+    one for the other); a group norm normalises each sample alone, so the mask changes nothing."""
+    if kind not in NORMS:
+        raise ValueError(f"norm must be one of {NORMS}, got {kind!r}")
+    if kind == "group":
+        gn = group_norm(channels, epsilon=epsilon, dtype=dtype, name=name.replace("bn", "gn"))
+        return lambda x, mask=None: gn(x)
+    return batch_norm(train, epsilon=epsilon, momentum=momentum, dtype=dtype, name=name)
 
 
 def batch_norm(train: bool, *, epsilon: float, momentum: float, dtype: Dtype, name: str):

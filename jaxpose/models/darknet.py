@@ -30,7 +30,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxpose.models.common import Dtype, check_images, conv, scaled
+from jaxpose.models.common import NORMS, Dtype, check_images, conv, group_norm, scaled
 
 DARKNET_BN_EPS = 1e-6
 DARKNET_BN_MOMENTUM = 0.99
@@ -145,10 +145,16 @@ class Darknet19Backbone(nn.Module):
     width: float = 1.0
     dtype: Dtype = jnp.float32
     reorg: str = "space_to_depth"
+    # "batch": darknet's batch norm (bn{i}, what `.weights` files hold); "group": GroupNorm
+    # (gn{i}, `common.group_norm`; beyond the paper, for nets trained from random weights)
+    norm: str = "batch"
 
     def _conv_bn_leaky(self, x, index, features, kernel, train):
         x = conv(features, kernel, use_bias=False, dtype=self.dtype, name=f"conv{index}")(x)
-        x = DarknetBatchNorm(self.dtype, name=f"bn{index}")(x, train)
+        if self.norm == "group":
+            x = group_norm(features, epsilon=DARKNET_BN_EPS, dtype=self.dtype, name=f"gn{index}")(x)
+        else:
+            x = DarknetBatchNorm(self.dtype, name=f"bn{index}")(x, train)
         return nn.leaky_relu(x, negative_slope=0.1)
 
     @nn.compact
@@ -156,6 +162,8 @@ class Darknet19Backbone(nn.Module):
         check_images(x, "Darknet19Backbone input x", min_hw=32, multiple=32)
         if self.reorg not in REORG_MODES:
             raise ValueError(f"reorg must be one of {REORG_MODES}, got {self.reorg!r}")
+        if self.norm not in NORMS:
+            raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
         x = x.astype(self.dtype)
         passthrough = None
         for index, kind, ch, k in DARKNET19_LAYERS:

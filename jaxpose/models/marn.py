@@ -154,6 +154,8 @@ class MARN(nn.Module):
     attention_scale_hw: bool = True
     flow_feature_scale: float = 1.0 / 20.0
     flownet_batch_norm: bool = False  # FlowNetS-BN layout (checkpoints exist with and without)
+    # the embedding's normalisation (`common.NORMS`): "batch" (the paper's ResNet18) or "group"
+    norm: str = "batch"
     pose_width: float | None = None  # the pose block's own width (None: `width`)
     flow_width: float | None = None  # FlowNetS's own width (None: `width`)
 
@@ -191,7 +193,7 @@ class MARN(nn.Module):
         self._check_inputs(render, image)
         b = render.shape[0]
         embedding = ResNet18Embedding(
-            width=self.width, d_em=self.d_em, dtype=self.dtype, name="embedding"
+            width=self.width, d_em=self.d_em, dtype=self.dtype, norm=self.norm, name="embedding"
         )
         both = None if mask is None else jnp.concatenate([mask, mask], axis=0)
         feats = embedding(jnp.concatenate([render, image], axis=0), train=train, mask=both)

@@ -13,7 +13,8 @@ decoders as in the paper's figure). Output convs per grid cell and class:
      cells) and depth t_z_m = depth_prior_m * exp(clip(raw, -4, 4)) (always finite, > 0;
      the small kernel makes the initial t_z close to depth_prior_m).
   C: C    confidence (sigmoid).
-Decoder batch norm is Flax's (eps 1e-5, momentum 0.9); the backbone's is darknet's.
+Decoder batch norm is Flax's (eps 1e-5, momentum 0.9); the backbone's is darknet's. With
+norm="group" (beyond the paper) every batch norm is a GroupNorm (`common.group_norm`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxpose.geometry import rot6d_to_rotmat, rotmat_to_quat
-from jaxpose.models.common import Dtype, batch_norm, check_images, conv, scaled
+from jaxpose.models.common import NORMS, Dtype, check_images, conv, norm_layer, scaled
 from jaxpose.models.darknet import Darknet19Backbone
 
 DEPTH_RAW_CLIP = 4.0
@@ -53,14 +54,16 @@ class DecoderBlock(nn.Module):
     width: float = 1.0
     dtype: Dtype = jnp.float32
     bias_init: nn.initializers.Initializer = nn.initializers.zeros
+    norm: str = "batch"  # NORMS: bn{i} (Flax BatchNorm) or gn{i} (`common.norm_layer`)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        n = scaled(256, self.width)
         for i in range(2):
-            x = conv(scaled(256, self.width), 3, use_bias=False, dtype=self.dtype, name=f"conv{i}")(
-                x
-            )
-            x = batch_norm(train, epsilon=1e-5, momentum=0.9, dtype=self.dtype, name=f"bn{i}")(x)
+            x = conv(n, 3, use_bias=False, dtype=self.dtype, name=f"conv{i}")(x)
+            x = norm_layer(
+                self.norm, train, n, epsilon=1e-5, momentum=0.9, dtype=self.dtype, name=f"bn{i}"
+            )(x)
             x = nn.leaky_relu(x, negative_slope=0.1)
         y = nn.Conv(
             self.out_features,
@@ -90,6 +93,7 @@ class PPN(nn.Module):
     depth_prior_m: float = 1.0
     reorg: str = "space_to_depth"
     rotation: str = "quat"  # the rotation head's output (ROTATIONS)
+    norm: str = "batch"  # every normalisation layer's kind (`common.NORMS`)
 
     @nn.compact
     def __call__(self, image_416: jax.Array, train: bool = False) -> dict[str, jax.Array]:
@@ -99,9 +103,15 @@ class PPN(nn.Module):
         if self.rotation not in ROTATIONS:
             raise ValueError(f"PPN rotation must be one of {ROTATIONS}, got {self.rotation!r}")
         c = self.num_classes
-        f = Darknet19Backbone(self.width, self.dtype, self.reorg, name="backbone")(image_416, train)
+        if self.norm not in NORMS:
+            raise ValueError(f"PPN norm must be one of {NORMS}, got {self.norm!r}")
+        f = Darknet19Backbone(self.width, self.dtype, self.reorg, self.norm, name="backbone")(
+            image_416, train
+        )
         b, s_h, s_w, _ = f.shape
-        block = lambda n, name, **kw: DecoderBlock(n, self.width, self.dtype, name=name, **kw)
+        block = lambda n, name, **kw: DecoderBlock(
+            n, self.width, self.dtype, norm=self.norm, name=name, **kw
+        )
         n_rot = len(_IDENTITY[self.rotation])
         a = block(n_rot * c, "block_a", bias_init=_identity_bias(self.rotation))(f, train)
         a = a.reshape(b, s_h, s_w, c, n_rot)

@@ -28,10 +28,10 @@ import jax.numpy as jnp
 
 from jaxpose.models.common import (
     Dtype,
-    batch_norm,
     check_images,
     conv,
     max_pool_torch,
+    norm_layer,
     resize_bilinear,
     scaled,
 )
@@ -58,12 +58,14 @@ class BasicBlock(nn.Module):
     features: int
     stride: int
     dtype: Dtype = jnp.float32
+    norm: str = "batch"  # `common.NORMS`
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool, mask: jax.Array | None = None) -> jax.Array:
-        bn = lambda name: batch_norm(
-            train, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype, name=name
-        )
+        bn = lambda name: norm_layer(
+            self.norm, train, self.features, epsilon=BN_EPS, momentum=BN_MOMENTUM,
+            dtype=self.dtype, name=name,
+        )  # fmt: skip
         y = conv(self.features, 3, self.stride, use_bias=False, dtype=self.dtype, name="conv1")(x)
         y = nn.relu(bn("bn1")(y, mask))
         y = conv(self.features, 3, 1, use_bias=False, dtype=self.dtype, name="conv2")(y)
@@ -90,6 +92,7 @@ class ResNet18Encoder(nn.Module):
 
     width: float = 1.0
     dtype: Dtype = jnp.float32
+    norm: str = "batch"  # `common.NORMS`: "group" names the layers gn* instead of bn*
 
     @nn.compact
     def __call__(
@@ -98,9 +101,10 @@ class ResNet18Encoder(nn.Module):
         x = imagenet_normalize(x.astype(jnp.float32)).astype(self.dtype)
         c0 = scaled(64, self.width)
         x = conv(c0, 7, 2, use_bias=False, dtype=self.dtype, name="conv1")(x)
-        x = batch_norm(train, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype, name="bn1")(
-            x, mask
-        )
+        x = norm_layer(
+            self.norm, train, c0, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype,
+            name="bn1",
+        )(x, mask)  # fmt: skip
         x = nn.relu(x)
         feats = {"stem": x}
         x = max_pool_torch(x, 3, 2, 1)
@@ -110,6 +114,7 @@ class ResNet18Encoder(nn.Module):
                     scaled(ch, self.width),
                     stride if i == 0 else 1,
                     self.dtype,
+                    self.norm,
                     name=f"{name}_{i}",
                 )(x, train, mask)
             feats[name] = x
@@ -126,6 +131,7 @@ class ResNet18Embedding(nn.Module):
     width: float = 1.0
     d_em: int = 32
     dtype: Dtype = jnp.float32
+    norm: str = "batch"  # `common.NORMS`, every layer of encoder and decoder
 
     @nn.compact
     def __call__(
@@ -133,7 +139,7 @@ class ResNet18Embedding(nn.Module):
     ) -> jax.Array:
         check_images(x, "ResNet18Embedding input x")
         h, w = x.shape[1], x.shape[2]
-        feats = ResNet18Encoder(self.width, self.dtype, name="encoder")(x, train, mask)
+        feats = ResNet18Encoder(self.width, self.dtype, self.norm, name="encoder")(x, train, mask)
         skips = (
             (feats["layer3"], 256),
             (feats["layer2"], 128),
@@ -144,10 +150,12 @@ class ResNet18Embedding(nn.Module):
         for i, (skip, ch) in enumerate(skips, start=1):
             y = resize_bilinear(y, (skip.shape[1], skip.shape[2]))
             y = jnp.concatenate([y, skip.astype(y.dtype)], axis=-1)
-            y = conv(scaled(ch, self.width), 3, use_bias=False, dtype=self.dtype, name=f"dec{i}")(y)
-            y = batch_norm(
-                train, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype, name=f"dec{i}_bn"
-            )(y, mask)
+            n = scaled(ch, self.width)
+            y = conv(n, 3, use_bias=False, dtype=self.dtype, name=f"dec{i}")(y)
+            y = norm_layer(
+                self.norm, train, n, epsilon=BN_EPS, momentum=BN_MOMENTUM, dtype=self.dtype,
+                name=f"dec{i}_bn",
+            )(y, mask)  # fmt: skip
             y = nn.relu(y)
         y = conv(
             self.d_em,
