@@ -97,6 +97,13 @@ def _merge(
     ]
     if shapes:
         errors.append("shape mismatches (wrong width or variant?):\n" + "\n".join(shapes))
+    if errors and any(
+        seg.startswith("gn") or seg.endswith("_gn") for p in flat for seg in p[1 + n :]
+    ):
+        errors.append(
+            "the module normalises with GroupNorm (model.ppn_norm / model.marn_norm = "
+            "'group'), pretrained files hold batch norms: import them into 'batch'"
+        )
     if errors:
         raise ConversionError(f"{source}: cannot convert:\n" + "\n".join(errors))
     for p, v in full.items():

@@ -188,6 +188,13 @@ def test_errors_list_offending_keys(tmp_path):
         f.write(b"\0" * 12)
     with pytest.raises(convert.ConversionError, match="match no layout"):
         convert.darknet_variables(path, _abstract(Darknet19Backbone(W_DARKNET), x))
+    # a GroupNorm module has no place for a file's batch norms, and the error says why
+    gn = _abstract(ResNet18Encoder(W, norm="group"), jnp.zeros((1, 64, 64, 3)))
+    with pytest.raises(convert.ConversionError, match=r"bn1(.|\n)*gn1(.|\n)*GroupNorm"):
+        convert.resnet18_variables(sd, gn)
+    _, _, path = _darknet_setup(tmp_path)
+    with pytest.raises(convert.ConversionError, match="GroupNorm"):
+        convert.darknet_variables(path, _abstract(Darknet19Backbone(W_DARKNET, norm="group"), x))
     with pytest.raises(FileNotFoundError, match="nothere.pth"):
         convert.load_torch_checkpoint(tmp_path / "nothere.pth")
 
