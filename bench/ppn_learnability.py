@@ -167,6 +167,9 @@ def main(argv=None) -> None:
                         help="memorisation: train on the same N batches (drawn once) every "
                         'step; JSON key "train" then scores those batches as trained')  # fmt: skip
     args = parser.parse_intermixed_args(argv)  # overrides may sit between options
+    if args.fixed_batches and args.score_train:
+        parser.error("--fixed-batches scores its own batches as the training fit: "
+                     "leave out --score-train")  # fmt: skip
     out = Path(args.out or f"bench/results/ppn_learnability_{jax.default_backend()}.json")
 
     cfg = load_config(args.config, [*args.overrides, "train.train_iterations=0"])
@@ -203,6 +206,9 @@ def main(argv=None) -> None:
 
     fixed = []
     if args.fixed_batches:  # the same batches every step: can PPN fit what it sees?
+        if args.fixed_batches > len(loader):
+            parser.error(f"--fixed-batches {args.fixed_batches}: the training split gives "
+                         f"{len(loader)} batches of {cfg.train.batch_size}")  # fmt: skip
         fixed_it = iter(loader)
         fixed = [device_batch(next(fixed_it)) for _ in range(args.fixed_batches)]
     fit_batches = fixed or setup.train_score_batches

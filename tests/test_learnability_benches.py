@@ -7,6 +7,7 @@ flat confidence of 0.5)."""
 import json
 
 import numpy as np
+import pytest
 from conftest import dataset_overrides
 
 from bench import marn_learnability, ppn_learnability
@@ -83,3 +84,13 @@ def test_ppn_learnability_fixed_batches_fit_what_it_trains_on(tiny_dataset_root,
     assert first["instances"] == last["instances"] >= 1
     rows = d["rows"]
     assert np.mean([r["L_pose"] for r in rows[-5:]]) < np.mean([r["L_pose"] for r in rows[:5]])
+
+
+def test_ppn_learnability_rejects_fit_options_it_cannot_honour(tiny_dataset_root, tmp_path, capsys):
+    args = _common(tiny_dataset_root, tmp_path / "x.json")
+    with pytest.raises(SystemExit):
+        ppn_learnability.main([*args, "--fixed-batches", "1", "--score-train", "2"])
+    assert "leave out --score-train" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # 4 training images give 2 batches of 2
+        ppn_learnability.main([*args, "--fixed-batches", "5"])
+    assert "--fixed-batches 5: the training split gives 2 batches" in capsys.readouterr().err
