@@ -175,7 +175,7 @@ def learnability_setup(cfg: Any, args: Any, score_train: int = 0) -> Learnabilit
     n_score = min(args.score_images, len(score_ds))
     score_batches = batches(score_ds, n_score)
     n_fit = min(score_train, len(train_ds))
-    fit_ds = Subset(train_ds, np.linspace(0, len(train_ds) - 1, n_fit).round().astype(int))
+    fit = np.linspace(0, len(train_ds) - 1, n_fit).round().astype(int)  # spread over the scenes
     steps_per_epoch = max(len(loader), 1)
     meta = {"config": args.config, "cfg": to_dict(cfg), "score": args.score,
             "train_images": len(train_ds), "score_images": n_score, "score_train_images": n_fit,
@@ -189,7 +189,7 @@ def learnability_setup(cfg: Any, args: Any, score_train: int = 0) -> Learnabilit
         n_steps=args.steps or total_steps(cfg, steps_per_epoch),
         steps_per_epoch=steps_per_epoch,
         meta=meta,
-        train_score_batches=batches(fit_ds, n_fit) if n_fit else [],
+        train_score_batches=batches(Subset(train_ds, fit), n_fit) if n_fit else [],
     )
 
 

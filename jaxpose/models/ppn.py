@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxpose.geometry import rot6d_to_rotmat, rotmat_to_quat
-from jaxpose.models.common import NORMS, Dtype, check_images, conv, norm_layer, scaled
+from jaxpose.models.common import Dtype, check_images, conv, norm_layer, scaled
 from jaxpose.models.darknet import Darknet19Backbone
 
 DEPTH_RAW_CLIP = 4.0
@@ -93,7 +93,7 @@ class PPN(nn.Module):
     depth_prior_m: float = 1.0
     reorg: str = "space_to_depth"
     rotation: str = "quat"  # the rotation head's output (ROTATIONS)
-    norm: str = "batch"  # every normalisation layer's kind (`common.NORMS`)
+    norm: str = "batch"  # every normalisation layer's kind (`common.NORMS`; the backbone checks it)
 
     @nn.compact
     def __call__(self, image_416: jax.Array, train: bool = False) -> dict[str, jax.Array]:
@@ -103,8 +103,6 @@ class PPN(nn.Module):
         if self.rotation not in ROTATIONS:
             raise ValueError(f"PPN rotation must be one of {ROTATIONS}, got {self.rotation!r}")
         c = self.num_classes
-        if self.norm not in NORMS:
-            raise ValueError(f"PPN norm must be one of {NORMS}, got {self.norm!r}")
         f = Darknet19Backbone(self.width, self.dtype, self.reorg, self.norm, name="backbone")(
             image_416, train
         )
