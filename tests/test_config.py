@@ -17,8 +17,8 @@ def test_every_shipped_config_loads_and_validates(path):
 
 
 def test_cpu_config_is_tiny_trained_longer():
-    """configs/cpu changes only the schedule, PPN's rate, the number of training scenes, the
-    bookkeeping and the evaluation's size."""
+    """configs/cpu changes only the schedule (L_conf's weighting included), PPN's rate, the
+    number of training scenes, the bookkeeping and the evaluation's size."""
     tiny, cpu = to_dict(load_config("tiny")), to_dict(load_config("cpu"))
     changed = {
         f"{section}.{k}"
@@ -38,6 +38,7 @@ def test_cpu_config_is_tiny_trained_longer():
         "data.root",
         "data.synthetic_scenes",
         "train.ppn_learning_rate",
+        "loss.lambda_switch_epoch",
     }
 
 
@@ -101,3 +102,17 @@ def test_config_file_errors_name_the_file(tmp_path, source, match):
 def test_unknown_config_name():
     with pytest.raises(ConfigError, match=r"config 'configs/tiyn' not found \(looked for"):
         load_config("configs/tiyn")
+
+
+def test_config_choices_are_the_ones_the_code_implements():
+    """config._CHOICES repeats (config imports no model code) the values that the nets and the
+    generator implement; a value added to one side only would be accepted and then fail, or be
+    rejected though it works."""
+    from jaxpose import config
+    from jaxpose.data import synthetic
+    from jaxpose.models import common, ppn
+
+    assert config._CHOICES["model.ppn_rotation"] == ppn.ROTATIONS
+    assert config._CHOICES["model.ppn_norm"] == common.NORMS
+    assert config._CHOICES["model.marn_norm"] == common.NORMS
+    assert config._CHOICES["data.synthetic_rotations"] == synthetic.ROTATIONS
