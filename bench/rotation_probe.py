@@ -2,16 +2,19 @@
 
 PPN's rotation has stayed at about the best constant's on held-out and on training images in
 every run (`bench/ppn_learnability.py`), at any width, head or frame tried. This probe takes
-the detector away: it cuts a zoom-in crop around each asymmetric instance at its true pose
-(`pipeline.real_crops` with the ground truth: the object centred, the window `--zoom` times its
-projected box) from `--epochs` augmented passes over the training split, and trains a plain
-CNN (`RotationCNN`: five conv + BatchNorm + ReLU layers, an FC, a 6D rotation per class) to
-give the instance's rotation, allocentric by default (`geometry.ray_rotation`: the view along
-the ray through the centre, which is what a crop shows), with large batches of those crops.
+the detector away: it cuts a crop around each asymmetric instance at its true pose
+(`pipeline.real_crops` with the ground truth: the object centred, the window `--zoom` times
+its projected box, or with `--zoom 0` the paper's fixed crop at native resolution, where the
+object keeps its size in the image) from `--epochs` augmented passes over the training split,
+and trains a plain CNN (`RotationCNN`: five conv + BatchNorm + ReLU layers, an FC, a 6D
+rotation per class) to give the instance's rotation, allocentric by default
+(`geometry.ray_rotation`: the view along the ray through the centre, which is what a crop
+shows), with large batches of those crops.
 Symmetric objects are left out: their rotation is not defined by the image.
 
     python bench/rotation_probe.py --config configs/tiny --loss points --zoom 1 --seconds 600 \
-        [--frame egocentric] [--val-scenes 4] [--epochs 6] [--batch 32] [--lr 1e-3] \
+        [--frame egocentric] [--width 32] [--head fc|gap] [--val-scenes 4] [--epochs 6] \
+        [--batch 32] [--lr 1e-3] \
         [--tuples crops.npz] [section.field=value ...]
 
 `--loss points` is PPN's L_pose with the true translation (the mean distance of the model
@@ -60,17 +63,22 @@ from jaxpose.objects import ObjectSet  # noqa: E402
 from jaxpose.pipeline import real_crops  # noqa: E402
 
 LOSSES = ("points", "matrix")
+HEADS = ("fc", "gap")
 FRAMES = ("allocentric", "egocentric")
 
 
 class RotationCNN(nn.Module):
     """Five 3x3 conv + BatchNorm + ReLU layers (stride 2 after the first) on the crop, an FC of
     256, and a 6D rotation per class (`geometry.rot6d_to_rotmat`), starting at the identity.
+    head "fc": the FC reads the last feature map flattened (a weight per position, so where a
+    part lies can be read off); "gap": its spatial mean (translation-invariant, as a
+    convolutional head at one grid cell: the layout must be carried by the channels).
 
     crop (N, S, S, 3) float [0, 1], obj_idx (N,) int -> R (N, 3, 3)."""
 
     num_classes: int
     width: int = 32
+    head: str = "fc"
 
     @nn.compact
     def __call__(self, crop, obj_idx, train=False):
@@ -78,7 +86,8 @@ class RotationCNN(nn.Module):
         for k, ch in enumerate((1, 1, 2, 2, 4)):
             x = nn.Conv(ch * self.width, (3, 3), strides=(2, 2) if k else (1, 1), padding=1)(x)
             x = nn.relu(nn.BatchNorm(use_running_average=not train, momentum=0.9)(x))
-        x = nn.relu(nn.Dense(256)(x.reshape(x.shape[0], -1)))
+        x = jnp.mean(x, axis=(1, 2)) if self.head == "gap" else x.reshape(x.shape[0], -1)
+        x = nn.relu(nn.Dense(256)(x))
         identity = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]), self.num_classes)
         y = nn.Dense(
             6 * self.num_classes,
@@ -128,12 +137,15 @@ def main(argv=None) -> None:
     ap.add_argument("--config", default="configs/tiny")
     ap.add_argument("--loss", choices=LOSSES, default="points")
     ap.add_argument("--frame", choices=FRAMES, default="allocentric")
-    ap.add_argument("--zoom", type=float, default=None, help="default: pipeline.zoom")
+    ap.add_argument("--zoom", type=float, default=None,
+                    help="the window at ZOOM x the projected box (0: the paper's fixed crop at "
+                    "native resolution); default: the config's crop")  # fmt: skip
     ap.add_argument("--val-scenes", type=int, default=4)
     ap.add_argument("--epochs", type=int, default=6, help="augmented passes cut for training")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (constant)")
     ap.add_argument("--width", type=int, default=32, help="RotationCNN's first conv channels")
+    ap.add_argument("--head", choices=HEADS, default="fc", help="RotationCNN's read-out")
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--seconds", type=float, default=600.0, help="training time budget")
     ap.add_argument("--eval-every", type=int, default=250)
@@ -143,10 +155,14 @@ def main(argv=None) -> None:
     a = ap.parse_intermixed_args(argv)
     if a.val_scenes < 1:
         ap.error(f"--val-scenes: expected >= 1, got {a.val_scenes}")
-    extra = [] if a.zoom is None else ["pipeline.crop_mode=zoom", f"pipeline.zoom={a.zoom}"]
+    if a.zoom is not None and a.zoom < 0:
+        ap.error(f"--zoom: expected >= 0, got {a.zoom}")
+    extra = []
+    if a.zoom == 0:  # the paper's fixed crop: the window at native resolution
+        extra = ["pipeline.crop_mode=fixed"]
+    elif a.zoom is not None:
+        extra = ["pipeline.crop_mode=zoom", f"pipeline.zoom={a.zoom}"]
     cfg = load_config(a.config, [*a.overrides, *extra])
-    if cfg.pipeline.crop_mode != "zoom":
-        ap.error("the probe cuts zoom-in crops: pass --zoom or pipeline.crop_mode=zoom")
     train_ds, _ = build_datasets(cfg)
     train_ds, val_ds = hold_out_scenes(train_ds, a.val_scenes)
     objects = ObjectSet.from_dataset(train_ds, cfg.loss.num_points)
@@ -215,7 +231,7 @@ def main(argv=None) -> None:
     print(f"best constant per object: val {baseline['val']['median_deg']:.1f} deg median, "
           f"train {baseline['train']['median_deg']:.1f}")  # fmt: skip
 
-    net = RotationCNN(objects.num_classes, a.width)
+    net = RotationCNN(objects.num_classes, a.width, a.head)
     s = cfg.pipeline.crop_size
     variables = net.init(init_key(cfg.train.seed), jnp.zeros((2, s, s, 3)), jnp.zeros(2, int))
     optimizer = optax.adam(a.lr)

@@ -4,6 +4,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from bench import rotation_probe
@@ -52,8 +53,9 @@ def test_rotation_losses_against_numpy():
     np.testing.assert_allclose(float(got_matrix), want_matrix, rtol=1e-5)
 
 
-def test_rotation_cnn_starts_at_the_identity_and_selects_its_class():
-    net = rotation_probe.RotationCNN(num_classes=3, width=4)
+@pytest.mark.parametrize("head", rotation_probe.HEADS)
+def test_rotation_cnn_starts_at_the_identity_and_selects_its_class(head):
+    net = rotation_probe.RotationCNN(num_classes=3, width=4, head=head)
     crops = jax.random.uniform(jax.random.key(0), (4, 16, 16, 3))
     idx = jnp.array([0, 1, 2, 1])
     v = net.init(jax.random.key(1), crops, idx)
@@ -66,6 +68,8 @@ def test_rotation_cnn_starts_at_the_identity_and_selects_its_class():
     b[1] = [0.0, 1.0, 0.0, -1.0, 0.0, 0.0]  # columns (0, 1, 0), (-1, 0, 0): 90 deg about z
     p[dense] = {**p[dense], "bias": jnp.asarray(b.reshape(-1))}
     R = np.asarray(net.apply({**v, "params": p}, crops, idx))
+    if head == "gap":  # the FC reads the spatial mean: its input is the last map's channels
+        assert p["Dense_0"]["kernel"].shape[0] == 4 * 4
     turn = Rotation.from_euler("z", 90, degrees=True).as_matrix()
     for n, c in enumerate(np.asarray(idx)):
         np.testing.assert_allclose(R[n], turn if c == 1 else np.eye(3), atol=1e-6)
