@@ -28,6 +28,9 @@ class ModelConfig:
     """Network sizes. `*_width` multiplies every channel count (1.0 = the paper's nets)."""
 
     ppn_width: float = 1.0
+    # width of PPN's three decoder blocks alone (0: ppn_width); the blocks run on the 13 x 13
+    # grid, so widening them costs little beside the backbone
+    ppn_head_width: float = 0.0
     marn_width: float = 1.0
     marn_pose_width: float = 0.0  # width of MARN's residual pose block alone (0: marn_width)
     marn_flow_width: float = 0.0  # width of MARN's FlowNetS alone (0: marn_width)
@@ -364,10 +367,13 @@ def validate(cfg: Config) -> Config:
     if cfg.loss.pose_rot_weight < 0:
         raise ConfigError(f"loss.pose_rot_weight must be >= 0, got {cfg.loss.pose_rot_weight}")
     m = cfg.model
-    if min(m.ppn_width, m.marn_width) <= 0 or min(m.marn_pose_width, m.marn_flow_width) < 0:
+    if (
+        min(m.ppn_width, m.marn_width) <= 0
+        or min(m.marn_pose_width, m.marn_flow_width, m.ppn_head_width) < 0
+    ):
         raise ConfigError(
             "model.*_width must be > 0 (model.marn_pose_width: >= 0, model.marn_flow_width: "
-            ">= 0; 0 = marn_width)"
+            ">= 0; 0 = marn_width; model.ppn_head_width: >= 0; 0 = ppn_width)"
         )
     return cfg
 

@@ -77,6 +77,7 @@ class PoseModel:
         return PPN(
             num_classes=self.num_classes,
             width=m.ppn_width,
+            head_width=m.ppn_head_width or None,
             dtype=self.compute_dtype,
             depth_prior_m=m.depth_prior_m,
             reorg=m.reorg,

@@ -66,6 +66,7 @@ def test_cpu_config_is_tiny_trained_longer():
         ("train.ppn_learning_rate=-1e-3", r"train.ppn_learning_rate >= 0 .*got 0.0003 and -0.001"),
         ("model.marn_width=0", r"model.\*_width must be > 0"),
         ("model.marn_pose_width=-1", r"model.marn_pose_width: >= 0"),
+        ("model.ppn_head_width=-0.5", r"model.ppn_head_width: >= 0"),
         ("train.steps", "override 'train.steps' is not of the form section.field=value"),
         ("train=3", "train is a section, set one of its fields"),
     ],

@@ -156,6 +156,28 @@ def test_darknet_backbone_and_ppn_shapes():
     assert np.all(np.asarray(out["t_z_m"]) > 0)
 
 
+def test_ppn_head_width_sizes_the_decoder_blocks_alone():
+    x = jax.ShapeDtypeStruct((2, 64, 64, 3), jnp.float32)
+    key = jax.random.key(0)
+    narrow = jax.eval_shape(PPN(num_classes=3, width=1 / 32).init, key, x)["params"]
+    wide = jax.eval_shape(PPN(num_classes=3, width=1 / 32, head_width=0.25).init, key, x)
+    wide = wide["params"]
+    for block, out in (("block_a", 3 * 4), ("block_b", 3 * 3), ("block_c", 3)):
+        assert narrow[block]["conv0"]["kernel"].shape == (3, 3, 32, 8)  # 256 / 32
+        assert wide[block]["conv0"]["kernel"].shape == (3, 3, 32, 64)  # 256 / 4
+        assert wide[block]["conv1"]["kernel"].shape == (3, 3, 64, 64)
+        assert wide[block]["out"]["kernel"].shape == (1, 1, 64, out)
+    shapes = lambda p: jax.tree_util.tree_map(lambda a: a.shape, p)  # noqa: E731
+    assert shapes(wide["backbone"]) == shapes(narrow["backbone"])
+    # the config field reaches the net; 0 keeps the backbone's width
+    from jaxpose.config import load_config
+    from jaxpose.pipeline import PoseModel
+
+    cfg = load_config("configs/tiny", ["model.ppn_head_width=0.25"])
+    assert PoseModel(cfg=cfg, num_classes=3).ppn.head_width == 0.25
+    assert PoseModel(cfg=load_config("configs/tiny"), num_classes=3).ppn.head_width is None
+
+
 def test_ppn_6d_rotation_head_gives_the_quaternion_of_its_gram_schmidt_rotation():
     from scipy.spatial.transform import Rotation
 

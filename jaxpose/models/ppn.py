@@ -85,10 +85,12 @@ class PPN(nn.Module):
       quat (B, S, S, C, 4) unit (w, x, y, z); offset (B, S, S, C, 2) in [0, 1] (x, y) cells;
       t_z_m (B, S, S, C) metres > 0; conf (B, S, S, C) in [0, 1].
     Params: `backbone/...` (Darknet19Backbone, darknet importer), `block_a|b|c/...`.
+    head_width: the decoder blocks' width (None: `width`; beyond the paper, which has one).
     """
 
     num_classes: int
     width: float = 1.0
+    head_width: float | None = None
     dtype: Dtype = jnp.float32
     depth_prior_m: float = 1.0
     reorg: str = "space_to_depth"
@@ -107,8 +109,9 @@ class PPN(nn.Module):
             image_416, train
         )
         b, s_h, s_w, _ = f.shape
+        head_width = self.width if self.head_width is None else self.head_width
         block = lambda n, name, **kw: DecoderBlock(
-            n, self.width, self.dtype, norm=self.norm, name=name, **kw
+            n, head_width, self.dtype, norm=self.norm, name=name, **kw
         )
         n_rot = len(_IDENTITY[self.rotation])
         a = block(n_rot * c, "block_a", bias_init=_identity_bias(self.rotation))(f, train)
