@@ -22,10 +22,10 @@ points under the two rotations: `loss.pose_form=disentangled`'s rotation part); 
 the squared Frobenius distance of the two matrices, a loss convex in the net's 6D output up
 to Gram-Schmidt. Scored every `--eval-every` steps on the validation scenes (the last
 `--val-scenes` of the training split, not augmented) and on as many training crops: the median
-geodesic error (deg), the share within 10 / 20 / 45 deg, against the best constant rotation
-per object (`constant_rotations`, the chordal mean of the training rotations of each object,
-scored on the same crops). Prints a table and writes JSON (default
-bench/results/rotation_probe_<backend>.json).
+geodesic error (deg), the share within 10 / 20 / 45 deg, against a constant rotation per
+object (`constant_rotations`: the chordal mean of each object's training rotations, the
+constant of least squared Frobenius error, scored on the same crops). Prints a table and
+writes JSON (default bench/results/rotation_probe_<backend>.json).
 """
 
 from __future__ import annotations
@@ -228,8 +228,8 @@ def main(argv=None) -> None:
         )
         for name, d in (("val", val), ("train", fit))
     }
-    print(f"best constant per object: val {baseline['val']['median_deg']:.1f} deg median, "
-          f"train {baseline['train']['median_deg']:.1f}")  # fmt: skip
+    print(f"constant per object (chordal mean): val {baseline['val']['median_deg']:.1f} deg "
+          f"median, train {baseline['train']['median_deg']:.1f}")  # fmt: skip
 
     net = RotationCNN(objects.num_classes, a.width, a.head)
     s = cfg.pipeline.crop_size
