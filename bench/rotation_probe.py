@@ -9,13 +9,14 @@ object keeps its size in the image) from `--epochs` augmented passes over the tr
 and trains a plain CNN (`RotationCNN`: five conv + BatchNorm + ReLU layers, an FC, a 6D
 rotation per class) to give the instance's rotation, allocentric by default
 (`geometry.ray_rotation`: the view along the ray through the centre, which is what a crop
-shows), with large batches of those crops.
-Symmetric objects are left out: their rotation is not defined by the image.
+shows), with large batches of those crops. `--perturbed` cuts each window for the pose
+perturbed as MARN's training inputs are (`objective.training_perturbation`), as MARN's real
+crop is cut: can the true rotation be read from the crop that MARN sees? Symmetric objects are
+left out: their rotation is not defined by the image.
 
     python bench/rotation_probe.py --config configs/tiny --loss points --zoom 1 --seconds 600 \
-        [--frame egocentric] [--width 32] [--head fc|gap] [--val-scenes 4] [--epochs 6] \
-        [--batch 32] [--lr 1e-3] \
-        [--tuples crops.npz] [section.field=value ...]
+        [--frame egocentric] [--width 32] [--head fc|gap] [--perturbed] [--val-scenes 4] \
+        [--epochs 6] [--batch 32] [--lr 1e-3] [--tuples crops.npz] [section.field=value ...]
 
 `--loss points` is PPN's L_pose with the true translation (the mean distance of the model
 points under the two rotations: `loss.pose_form=disentangled`'s rotation part); `--loss matrix`
@@ -58,7 +59,7 @@ from jaxpose.geometry import (  # noqa: E402
     rotation_error_deg,
 )
 from jaxpose.models.common import apply_module  # noqa: E402
-from jaxpose.objective import device_batch  # noqa: E402
+from jaxpose.objective import device_batch, training_perturbation  # noqa: E402
 from jaxpose.objects import ObjectSet  # noqa: E402
 from jaxpose.pipeline import real_crops  # noqa: E402
 
@@ -140,6 +141,10 @@ def main(argv=None) -> None:
     ap.add_argument("--zoom", type=float, default=None,
                     help="the window at ZOOM x the projected box (0: the paper's fixed crop at "
                     "native resolution); default: the config's crop")  # fmt: skip
+    ap.add_argument("--perturbed", action="store_true",
+                    help="cut each window for the pose perturbed as MARN's training inputs are "
+                    "(the object off-centre and off-scale, as in MARN's real crop); the target "
+                    "stays the true rotation")  # fmt: skip
     ap.add_argument("--val-scenes", type=int, default=4)
     ap.add_argument("--epochs", type=int, default=6, help="augmented passes cut for training")
     ap.add_argument("--batch", type=int, default=32)
@@ -169,11 +174,13 @@ def main(argv=None) -> None:
     meshes = objects.meshes
 
     @compile_options.jit
-    def cut(batch):
+    def cut(batch, key):
         obj_idx, R, t, K = batch["obj_idx"], batch["R"], batch["t"], batch["K"]
-        crop, _, ok = real_crops(
-            batch["image"], K, R, t, meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx], cfg
-        )
+        R_c, t_c = R, t  # the pose the window is cut for
+        if a.perturbed:
+            R_c, t_c = training_perturbation(key, R, t, meshes.diameter[obj_idx], cfg)
+        bmin, bmax = meshes.bbox_min[obj_idx], meshes.bbox_max[obj_idx]
+        crop, _, ok = real_crops(batch["image"], K, R_c, t_c, bmin, bmax, cfg)
         c_px = project_points(K[:, None], t[..., None, :])[0][..., 0, :]  # (B, D, 2)
         R_allo = jnp.swapaxes(ray_rotation(c_px, K[:, None]), -1, -2) @ R
         n = obj_idx.size
@@ -192,10 +199,12 @@ def main(argv=None) -> None:
             num_workers=0,
             drop_last=False,
         )
-        parts = []
+        parts, k = [], 0
         for _ in range(passes):
             for b in loader:
-                crop, R, idx, keep = jax.device_get(cut(device_batch(b)))
+                key = jax.random.PRNGKey(1000 * seed + k)
+                crop, R, idx, keep = jax.device_get(cut(device_batch(b), key))
+                k += 1
                 parts.append({"crop": crop[keep], "R": R[keep], "obj_idx": idx[keep]})
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
