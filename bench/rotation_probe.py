@@ -83,6 +83,8 @@ class RotationCNN(nn.Module):
 
     @nn.compact
     def __call__(self, crop, obj_idx, train=False):
+        if self.head not in HEADS:
+            raise ValueError(f"RotationCNN head must be one of {HEADS}, got {self.head!r}")
         x = crop
         for k, ch in enumerate((1, 1, 2, 2, 4)):
             x = nn.Conv(ch * self.width, (3, 3), strides=(2, 2) if k else (1, 1), padding=1)(x)

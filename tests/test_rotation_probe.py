@@ -73,3 +73,9 @@ def test_rotation_cnn_starts_at_the_identity_and_selects_its_class(head):
     turn = Rotation.from_euler("z", 90, degrees=True).as_matrix()
     for n, c in enumerate(np.asarray(idx)):
         np.testing.assert_allclose(R[n], turn if c == 1 else np.eye(3), atol=1e-6)
+
+
+def test_rotation_cnn_rejects_an_unknown_head():
+    net = rotation_probe.RotationCNN(num_classes=2, width=4, head="mean")
+    with pytest.raises(ValueError, match=r"head must be one of \('fc', 'gap'\), got 'mean'"):
+        net.init(jax.random.key(0), jnp.zeros((1, 16, 16, 3)), jnp.zeros(1, int))
