@@ -193,6 +193,48 @@ def learnability_setup(cfg: Any, args: Any, score_train: int = 0) -> Learnabilit
     )
 
 
+def cut_passes(ds, cut, objects, cfg, passes: int, augment: bool, seed: int) -> dict:
+    """What `cut(batch, key)` cuts from `passes` passes over `ds` in batches of 4 images
+    (shuffled by `seed`, augmented as training is if `augment`), each batch with its own key
+    `PRNGKey(1000 * seed + k)`: `cut` returns a dict of (N, ...) arrays with a "valid" (N,)
+    mask; the rows it marks valid, concatenated over every batch, without "valid"."""
+    from jaxpose.data.datasets import make_augment
+    from jaxpose.data.loader import Loader
+    from jaxpose.objective import device_batch
+
+    loader = Loader(ds, 4, objects.num_classes, cfg.data.max_objects, seed=seed,
+                    augment=make_augment(cfg) if augment else None, num_workers=0,
+                    drop_last=False)  # fmt: skip
+    parts, k = [], 0
+    for _ in range(passes):
+        for b in loader:
+            parts.append(jax.device_get(cut(device_batch(b), jax.random.PRNGKey(1000 * seed + k))))
+            k += 1
+    flat = {key: np.concatenate([q[key] for q in parts]) for key in parts[0]}
+    keep = flat.pop("valid")
+    return {key: v[keep] for key, v in flat.items()}
+
+
+def cached_splits(path: str | None, make: Callable[[], tuple[dict, dict]]) -> tuple[dict, dict]:
+    """(train, val) dicts of arrays: read from the .npz at `path` if it exists (keys
+    "train/<name>", "val/<name>"), else `make()`, written there when a path is given. The
+    file does not record what made it."""
+    from pathlib import Path
+
+    cache = Path(path) if path else None
+    if cache is not None and cache.exists():
+        with np.load(cache) as z:
+            train = {k[6:]: z[k] for k in z.files if k.startswith("train/")}
+            val = {k[4:]: z[k] for k in z.files if k.startswith("val/")}
+        return train, val
+    train, val = make()
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cache, **{f"train/{k}": v for k, v in train.items()},
+                 **{f"val/{k}": v for k, v in val.items()})  # fmt: skip
+    return train, val
+
+
 def pose_error_parts(R, t, R_g, t_g, points, symmetric) -> dict:
     """Errors of poses against the ground truth, and their parts (what is and is not learned).
 

@@ -45,13 +45,12 @@ import optax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import device_name  # noqa: E402
+from bench.common import cached_splits, cut_passes, device_name  # noqa: E402
 from jaxpose import compile_options  # noqa: E402
 from jaxpose.checkpoints import init_key  # noqa: E402
 from jaxpose.config import load_config, to_dict  # noqa: E402
 from jaxpose.data.bop import hold_out_scenes  # noqa: E402
-from jaxpose.data.datasets import build_datasets, make_augment  # noqa: E402
-from jaxpose.data.loader import Loader  # noqa: E402
+from jaxpose.data.datasets import build_datasets  # noqa: E402
 from jaxpose.geometry import (  # noqa: E402
     project_points,
     ray_rotation,
@@ -59,7 +58,7 @@ from jaxpose.geometry import (  # noqa: E402
     rotation_error_deg,
 )
 from jaxpose.models.common import apply_module  # noqa: E402
-from jaxpose.objective import device_batch, training_perturbation  # noqa: E402
+from jaxpose.objective import training_perturbation  # noqa: E402
 from jaxpose.objects import ObjectSet  # noqa: E402
 from jaxpose.pipeline import real_crops  # noqa: E402
 
@@ -188,43 +187,17 @@ def main(argv=None) -> None:
         n = obj_idx.size
         target = R_allo if a.frame == "allocentric" else R
         keep = ok & batch["obj_valid"].reshape(n) & ~objects.symmetric[obj_idx].reshape(n)
-        return crop, target.reshape(n, 3, 3), obj_idx.reshape(n), keep
-
-    def crops_of(ds, passes: int, augment: bool, seed: int) -> dict[str, np.ndarray]:
-        loader = Loader(
-            ds,
-            4,
-            objects.num_classes,
-            cfg.data.max_objects,
-            seed=seed,
-            augment=make_augment(cfg) if augment else None,
-            num_workers=0,
-            drop_last=False,
-        )
-        parts, k = [], 0
-        for _ in range(passes):
-            for b in loader:
-                key = jax.random.PRNGKey(1000 * seed + k)
-                crop, R, idx, keep = jax.device_get(cut(device_batch(b), key))
-                k += 1
-                parts.append({"crop": crop[keep], "R": R[keep], "obj_idx": idx[keep]})
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return {"crop": crop, "R": target.reshape(n, 3, 3), "obj_idx": obj_idx.reshape(n),
+                "valid": keep}  # fmt: skip
 
     t0 = time.perf_counter()
-    cache = Path(a.tuples) if a.tuples else None
-    if cache is not None and cache.exists():
-        with np.load(cache) as z:
-            train = {k[6:]: z[k] for k in z.files if k.startswith("train/")}
-            val = {k[4:]: z[k] for k in z.files if k.startswith("val/")}
-    else:
-        train, val = crops_of(train_ds, a.epochs, True, 1), crops_of(val_ds, 1, False, 2)
-        if cache is not None:
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            np.savez(
-                cache,
-                **{f"train/{k}": v for k, v in train.items()},
-                **{f"val/{k}": v for k, v in val.items()},
-            )
+    train, val = cached_splits(
+        a.tuples,
+        lambda: (
+            cut_passes(train_ds, cut, objects, cfg, a.epochs, True, 1),
+            cut_passes(val_ds, cut, objects, cfg, 1, False, 2),
+        ),
+    )
     n_train, n_val = len(train["crop"]), len(val["crop"])
     print(f"{n_train} training / {n_val} validation crops in {time.perf_counter() - t0:.0f} s")
     if n_train < a.batch or n_val == 0:

@@ -50,17 +50,16 @@ import optax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import first_scenes  # noqa: E402
+from bench.common import cached_splits, cut_passes, first_scenes  # noqa: E402
 from jaxpose import compile_options, supervision  # noqa: E402
 from jaxpose.checkpoints import init_key  # noqa: E402
 from jaxpose.config import load_config, to_dict  # noqa: E402
 from jaxpose.data.bop import hold_out_scenes  # noqa: E402
-from jaxpose.data.datasets import build_datasets, make_augment  # noqa: E402
-from jaxpose.data.loader import Loader  # noqa: E402
+from jaxpose.data.datasets import build_datasets  # noqa: E402
 from jaxpose.data.targets import perturb_pose  # noqa: E402
 from jaxpose.geometry import quat_to_rotmat, rotation_error_deg  # noqa: E402
 from jaxpose.models.common import apply_module  # noqa: E402
-from jaxpose.objective import device_batch, rendered_true_flow, training_perturbation  # noqa: E402
+from jaxpose.objective import rendered_true_flow, training_perturbation  # noqa: E402
 from jaxpose.objects import ObjectSet  # noqa: E402
 from jaxpose.pipeline import MAX_DZ_LOG, PoseModel, real_crops  # noqa: E402
 from renderers import render  # noqa: E402
@@ -243,47 +242,16 @@ def main(argv=None) -> None:
                 objects, obj_idx.reshape(n), rendered.depth, K_crop, R0, t0, R, t
             )
         valid = ok & batch["obj_valid"].reshape(n)
-        return rendered.rgb, real, target, objects.symmetric[obj_idx].reshape(n), valid
+        sym = objects.symmetric[obj_idx].reshape(n)
+        return {"render": rendered.rgb, "real": real, "sym": sym, **target, "valid": valid}
 
     def tuples(ds, passes: int, augment: bool, seed: int, only=a.only) -> dict[str, np.ndarray]:
-        cut_fn = make_cut(only)
-        loader = Loader(
-            ds,
-            4,
-            objects.num_classes,
-            cfg.data.max_objects,
-            seed=seed,
-            augment=make_augment(cfg) if augment else None,
-            num_workers=0,
-            drop_last=False,
-        )
-        parts, k = [], 0
-        for _ in range(passes):
-            for b in loader:
-                rgb, real, tgt, sym, valid = jax.device_get(
-                    cut_fn(device_batch(b), jax.random.PRNGKey(1000 * seed + k))
-                )
-                k += 1
-                parts.append({"render": rgb, "real": real, "sym": sym, **tgt, "valid": valid})
-        flat = {key: np.concatenate([q[key] for q in parts]) for key in parts[0]}
-        keep = flat.pop("valid")
-        return {key: v[keep] for key, v in flat.items()}
+        return cut_passes(ds, make_cut(only), objects, cfg, passes, augment, seed)
 
     t0 = time.perf_counter()
-    cache = Path(a.tuples) if a.tuples else None
-    if cache is not None and cache.exists():
-        with np.load(cache) as z:
-            train = {k[6:]: z[k] for k in z.files if k.startswith("train/")}
-            val = {k[4:]: z[k] for k in z.files if k.startswith("val/")}
-    else:
-        train, val = tuples(train_ds, a.epochs, True, 1), tuples(val_ds, 4, False, 2)
-        if cache is not None:
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            np.savez(
-                cache,
-                **{f"train/{k}": v for k, v in train.items()},
-                **{f"val/{k}": v for k, v in val.items()},
-            )
+    train, val = cached_splits(
+        a.tuples, lambda: (tuples(train_ds, a.epochs, True, 1), tuples(val_ds, 4, False, 2))
+    )
     if first_factor is not None:
         first = tuples(train_ds, a.epochs, True, 3, only=first_factor)
         print(

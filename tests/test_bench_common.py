@@ -1,11 +1,19 @@
-"""bench/common.py's scoring of refined poses (shared by bench/marn_learnability.py and
-bench/flow_pose.py) against a float64 numpy computation of the same errors."""
+"""bench/common.py: the scoring of refined poses (shared by bench/marn_learnability.py and
+bench/flow_pose.py) against a float64 numpy computation of the same errors, and the cutting and
+caching of training tuples (shared by bench/update_regression.py and bench/rotation_probe.py)."""
 
+import jax
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from bench.common import first_scenes, pose_error_parts, summarize_errors
+from bench.common import (
+    cached_splits,
+    cut_passes,
+    first_scenes,
+    pose_error_parts,
+    summarize_errors,
+)
 
 RNG = np.random.default_rng(3)
 
@@ -74,3 +82,48 @@ def test_first_scenes_keeps_the_first_scene_ids():
     assert first_scenes(ds, 0) is ds and first_scenes(ds, 4) is ds and first_scenes(ds, 7) is ds
     with pytest.raises(ValueError, match="num_scenes"):
         first_scenes(ds, -1)
+
+
+def test_cached_splits_makes_once_then_reads_the_same_arrays(tmp_path):
+    calls = []
+
+    def make():
+        calls.append(1)
+        return {"a": np.arange(6).reshape(3, 2), "b": np.ones(3, bool)}, {"a": np.zeros((1, 2))}
+
+    path = tmp_path / "sub" / "cut.npz"
+    first = cached_splits(str(path), make)
+    second = cached_splits(str(path), make)
+    assert len(calls) == 1 and path.exists()
+    for got, want in zip(second, first, strict=True):
+        assert got.keys() == want.keys()
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k])
+    assert cached_splits(None, make)[0].keys() == first[0].keys() and len(calls) == 2
+
+
+def test_cut_passes_keeps_the_valid_rows_of_every_batch_and_pass(tiny_dataset_root):
+    from conftest import dataset_overrides
+
+    from jaxpose.config import load_config
+    from jaxpose.data.bop import BopDataset
+    from jaxpose.objects import ObjectSet
+
+    cfg = load_config("configs/tiny", dataset_overrides(tiny_dataset_root))
+    ds = BopDataset(tiny_dataset_root, split="train")
+    objects = ObjectSet.from_dataset(ds, num_points=20)
+    keys = []
+
+    def cut(batch, key):  # one row per slot: its object index, valid where the slot is
+        keys.append(np.asarray(key))
+        n = batch["obj_idx"].size
+        return {"obj": batch["obj_idx"].reshape(n), "valid": batch["obj_valid"].reshape(n)}
+
+    out = cut_passes(ds, cut, objects, cfg, passes=2, augment=False, seed=5)
+    per_pass = sum(len(s.instances.obj_id) for s in (ds[i] for i in range(len(ds))))
+    assert out.keys() == {"obj"} and len(out["obj"]) == 2 * per_pass
+    # each batch its own key, PRNGKey(1000 * seed + k)
+    assert len({k.tobytes() for k in keys}) == len(keys) == 2 * -(-len(ds) // 4)
+    np.testing.assert_array_equal(keys[0], np.asarray(jax.random.PRNGKey(5000)))
+    want = sorted(ds.obj_index(int(o)) for i in range(len(ds)) for o in ds[i].instances.obj_id)
+    assert sorted(out["obj"].tolist()) == sorted(2 * want)
