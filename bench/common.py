@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import platform
 import resource
@@ -105,8 +106,39 @@ def add_learnability_args(parser: Any, score_every: int) -> None:
                         help="train on the first N scenes of the training split that the "
                         "held-out ones leave (fewer views, the same held-out images; 0: "
                         "all)")  # fmt: skip
+    parser.add_argument("--anneal-by-time", action="store_true",
+                        help="run train.schedule's cosine over the --minutes budget of wall "
+                        "clock (from the first score, compile and scores included) instead of "
+                        "over train.steps, so that a time cap ends every run's schedule "
+                        "whatever its step rate; --steps still caps the steps")  # fmt: skip
     parser.add_argument("--out", default=None, help="JSON (default bench/results/...)")
     parser.add_argument("overrides", nargs="*", help="config overrides section.field=value")
+
+
+def anneal_by_time_config(cfg: Any, args: Any) -> Any:
+    """The config a learnability bench trains with: unchanged without `--anneal-by-time`;
+    with it, `train.schedule=constant` (the warm-up, then the peak rate), and the bench's loop
+    scales each update by `time_cosine` of the elapsed wall clock. Raises ValueError if the
+    config's schedule is not the cosine that this replaces."""
+    from jaxpose.config import override
+
+    if not getattr(args, "anneal_by_time", False):
+        return cfg
+    if cfg.train.schedule != "cosine":
+        raise ValueError(f"--anneal-by-time replaces train.schedule=cosine; the config has "
+                         f"train.schedule={cfg.train.schedule!r}")  # fmt: skip
+    return override(cfg, **{"train.schedule": "constant"})
+
+
+def time_cosine(elapsed_s: float, budget_s: float, floor: float = 0.01) -> float:
+    """`--anneal-by-time`'s factor on the learning rate: a cosine from 1 at 0 s to `floor` at
+    `budget_s` and after (`floor` is `checkpoints.make_optimizer`'s end of the cosine, 1 % of
+    the peak), as optax's cosine decay over the steps gives with the elapsed fraction of the
+    time in place of the step's. Raises ValueError for a budget <= 0."""
+    if budget_s <= 0:
+        raise ValueError(f"budget_s: expected > 0, got {budget_s}")
+    p = min(max(elapsed_s / budget_s, 0.0), 1.0)
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
 def first_scenes(dataset: Any, num_scenes: int) -> Any:
@@ -179,6 +211,7 @@ def learnability_setup(cfg: Any, args: Any, score_train: int = 0) -> Learnabilit
     steps_per_epoch = max(len(loader), 1)
     meta = {"config": args.config, "cfg": to_dict(cfg), "score": args.score,
             "train_images": len(train_ds), "score_images": n_score, "score_train_images": n_fit,
+            "anneal_by_time": bool(getattr(args, "anneal_by_time", False)),
             "backend": jax.default_backend(), "device": device_name(),
             "jax": jax.__version__}  # fmt: skip
     return Learnability(

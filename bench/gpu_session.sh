@@ -100,6 +100,8 @@ learn|ppn)
   [ "$mode" = ppn ] && bench=bench/ppn_learnability.py
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   # LEARN_DATA: overrides that every variant shares (e.g. the dataset), LEARN_ARGS: bench options
+  # (LEARN_ARGS=--anneal-by-time runs each variant's cosine over LEARN_MINUTES, so that the cap
+  # ends every schedule; without it a variant stopped by the cap is cut in the middle of its cosine)
   data=${LEARN_DATA:-}
   generate_tiny $data
   common="--config configs/tiny --steps ${LEARN_STEPS:-2000} --minutes ${LEARN_MINUTES:-4} \

@@ -15,6 +15,10 @@ ratio = L_ref / L_ref_input per iteration (1.0: no refinement learned) and ADD(-
     python bench/marn_learnability.py --config configs/tiny --minutes 30 --score test
         [--out bench/results/marn_learnability_cpu.json] [section.field=value ...]
 
+`--anneal-by-time` runs the cosine of `train.schedule` over the `--minutes` budget of wall
+clock instead of over `train.steps` (the rows' "lr_factor"), so that a time cap, as in the GPU
+sweeps where several runs share a card, ends each run's schedule whatever its step rate.
+
 Prints a table per score and writes JSON (rewritten after each score, so a run that is cut
 off keeps what it measured).
 """
@@ -36,9 +40,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import (  # noqa: E402
     add_learnability_args,
+    anneal_by_time_config,
     learnability_setup,
     pose_error_parts,
     summarize_errors,
+    time_cosine,
 )
 from jaxpose import compile_options  # noqa: E402
 from jaxpose.checkpoints import graft_pretrained, init_key, make_optimizer  # noqa: E402
@@ -122,6 +128,10 @@ def main(argv=None) -> None:
     out = Path(args.out or f"bench/results/marn_learnability_{jax.default_backend()}.json")
 
     cfg = load_config(args.config, ["train.marn_gt_fraction=1.0", *args.overrides])
+    try:
+        cfg = anneal_by_time_config(cfg, args)
+    except ValueError as e:
+        parser.error(str(e))
     setup = learnability_setup(cfg, args)
     objects, model, loader = setup.objects, setup.model, setup.loader
     score_batches, n_steps, steps_per_epoch = (
@@ -136,7 +146,7 @@ def main(argv=None) -> None:
     opt_state = optimizer.init(variables["marn"]["params"])
 
     @compile_options.jit
-    def step(marn, opt_state, batch, i):
+    def step(marn, opt_state, batch, i, lr_factor):
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), i)
 
         def loss_fn(params):
@@ -149,6 +159,7 @@ def main(argv=None) -> None:
 
         (_, (terms, new_marn)), grads = jax.value_and_grad(loss_fn, has_aux=True)(marn["params"])
         updates, opt_state = optimizer.update(grads, opt_state, marn["params"])
+        updates = jax.tree.map(lambda u: lr_factor * u, updates)  # --anneal-by-time, else 1
         new_marn = {**new_marn, "params": optax.apply_updates(marn["params"], updates)}
         return new_marn, opt_state, terms
 
@@ -176,6 +187,7 @@ def main(argv=None) -> None:
 
     print(f"{'steps':>6} {'L_ref mm':>9} {'input mm':>9} {'ratio':>7} {'L_upd':>7} "
           f"{'L_flow':>7} {'peak':>7} {'s':>6}")  # fmt: skip
+    anneal = args.anneal_by_time  # the cosine over the wall clock, not the steps
     t0 = time.perf_counter()
     do_score(0, 0.0)
     it, i = iter(loader), 0
@@ -185,9 +197,10 @@ def main(argv=None) -> None:
         except StopIteration:
             it = iter(loader)
             continue
-        marn, opt_state, terms = step(marn, opt_state, device_batch(batch), i)
+        lr = time_cosine(time.perf_counter() - t0, 60 * args.minutes) if anneal else 1.0
+        marn, opt_state, terms = step(marn, opt_state, device_batch(batch), i, lr)
         i += 1
-        window.append({k: float(v) for k, v in terms.items()})
+        window.append({**{k: float(v) for k, v in terms.items()}, "lr_factor": lr})
         if i % args.window == 0:
             w = {k: float(np.mean([r.get(k, np.nan) for r in window])) for k in window[0]}
             w["ratio"] = float(np.mean([r["L_ref"] / max(r["L_ref_input"], 1e-12) for r in window]))

@@ -32,6 +32,10 @@ as well (JSON key "train"): what training fits against what carries to unseen im
 `--fixed-batches N` trains on the same N batches at every step (a memorisation check) and
 scores them, as trained, under "train"; the rows give the training loss on them.
 
+`--anneal-by-time` runs the cosine of `train.schedule` over the `--minutes` budget of wall
+clock instead of over `train.steps` (the rows' "lr_factor"), so that a time cap, as in the GPU
+sweeps where several runs share a card, ends each run's schedule whatever its step rate.
+
 Prints a row per training window and one per score, and writes JSON (rewritten after each
 score, so a run that is cut off keeps what it measured).
 """
@@ -51,7 +55,12 @@ import optax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import add_learnability_args, learnability_setup  # noqa: E402
+from bench.common import (  # noqa: E402
+    add_learnability_args,
+    anneal_by_time_config,
+    learnability_setup,
+    time_cosine,
+)
 from jaxpose import compile_options, decode, geometry, losses  # noqa: E402
 from jaxpose.batch_stats import precise_batch_stats  # noqa: E402
 from jaxpose.checkpoints import init_key, make_optimizer  # noqa: E402
@@ -173,6 +182,10 @@ def main(argv=None) -> None:
     out = Path(args.out or f"bench/results/ppn_learnability_{jax.default_backend()}.json")
 
     cfg = load_config(args.config, [*args.overrides, "train.train_iterations=0"])
+    try:
+        cfg = anneal_by_time_config(cfg, args)
+    except ValueError as e:
+        parser.error(str(e))
     setup = learnability_setup(cfg, args, score_train=args.score_train)
     objects, model, loader = setup.objects, setup.model, setup.loader
     score_batches, n_steps, steps_per_epoch = (
@@ -185,7 +198,7 @@ def main(argv=None) -> None:
     opt_state = optimizer.init(variables["ppn"]["params"])
 
     @compile_options.jit
-    def step(ppn, opt_state, batch, lambdas):
+    def step(ppn, opt_state, batch, lambdas, lr_factor):
         def loss_fn(params):
             v = {**variables, "ppn": {**ppn, "params": params}}
             key = jax.random.PRNGKey(0)  # no MARN: nothing random in the loss
@@ -194,6 +207,7 @@ def main(argv=None) -> None:
 
         (_, (terms, new_ppn)), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppn["params"])
         updates, opt_state = optimizer.update(grads, opt_state, ppn["params"])
+        updates = jax.tree.map(lambda u: lr_factor * u, updates)  # --anneal-by-time, else 1
         new_ppn = {**new_ppn, "params": optax.apply_updates(ppn["params"], updates)}
         return new_ppn, opt_state, terms
 
@@ -247,6 +261,7 @@ def main(argv=None) -> None:
         out.write_text(json.dumps({"meta": meta, "rows": rows, "scores": scores}, indent=1))
 
     print(f"{'steps':>6} {'L_pose':>8} {'L_conf':>8} {'s':>6}")
+    anneal = args.anneal_by_time  # the cosine over the wall clock, not the steps
     t0 = time.perf_counter()
     do_score(0, 0.0)
     it, i = iter(loader), 0
@@ -260,9 +275,10 @@ def main(argv=None) -> None:
                 it = iter(loader)
                 continue
         lambdas = lambdas_for_epoch(cfg, i // steps_per_epoch)
-        ppn, opt_state, terms = step(ppn, opt_state, batch, lambdas)
+        lr = time_cosine(time.perf_counter() - t0, 60 * args.minutes) if anneal else 1.0
+        ppn, opt_state, terms = step(ppn, opt_state, batch, lambdas, lr)
         i += 1
-        window.append({k: float(v) for k, v in terms.items()})
+        window.append({**{k: float(v) for k, v in terms.items()}, "lr_factor": lr})
         if i % args.window == 0:
             w = {k: float(np.mean([r[k] for r in window])) for k in window[0]}
             rows.append({"steps": i, **w})

@@ -1,19 +1,27 @@
 """bench/common.py: the scoring of refined poses (shared by bench/marn_learnability.py and
 bench/flow_pose.py) against a float64 numpy computation of the same errors, and the cutting and
-caching of training tuples (shared by bench/update_regression.py and bench/rotation_probe.py)."""
+caching of training tuples (shared by bench/update_regression.py and bench/rotation_probe.py),
+and the learnability benches' cosine over the wall clock (`--anneal-by-time`) against optax's
+cosine over the steps."""
+
+import argparse
 
 import jax
 import numpy as np
+import optax
 import pytest
 from scipy.spatial.transform import Rotation
 
 from bench.common import (
+    anneal_by_time_config,
     cached_splits,
     cut_passes,
     first_scenes,
     pose_error_parts,
     summarize_errors,
+    time_cosine,
 )
+from jaxpose.config import load_config
 
 RNG = np.random.default_rng(3)
 
@@ -127,3 +135,30 @@ def test_cut_passes_keeps_the_valid_rows_of_every_batch_and_pass(tiny_dataset_ro
     np.testing.assert_array_equal(keys[0], np.asarray(jax.random.PRNGKey(5000)))
     want = sorted(ds.obj_index(int(o)) for i in range(len(ds)) for o in ds[i].instances.obj_id)
     assert sorted(out["obj"].tolist()) == sorted(2 * want)
+
+
+def test_time_cosine_is_optax_cosine_of_the_elapsed_fraction():
+    """The factor at elapsed time p * budget is optax's cosine decay (to 1 % of the peak, the
+    end of `make_optimizer`'s cosine) at step p * N of N; before 0 it is 1, after the budget
+    1 %; a budget <= 0 is an error."""
+    n, budget = 100, 90.0
+    reference = optax.cosine_decay_schedule(1.0, n, alpha=0.01)
+    for k in range(n + 1):
+        np.testing.assert_allclose(time_cosine(budget * k / n, budget), reference(k), rtol=1e-5)
+    assert time_cosine(-5.0, budget) == 1.0
+    assert time_cosine(2 * budget, budget) == pytest.approx(0.01)
+    with pytest.raises(ValueError, match="budget_s"):
+        time_cosine(1.0, 0.0)
+
+
+def test_anneal_by_time_config_swaps_the_cosine_for_a_constant_rate():
+    cfg = load_config("configs/tiny")
+    assert cfg.train.schedule == "cosine"
+    off, on = argparse.Namespace(anneal_by_time=False), argparse.Namespace(anneal_by_time=True)
+    assert anneal_by_time_config(cfg, off) is cfg
+    swapped = anneal_by_time_config(cfg, on)
+    assert swapped.train.schedule == "constant"
+    assert swapped.train.warmup_steps == cfg.train.warmup_steps  # the warm-up stays
+    assert swapped.train.learning_rate == cfg.train.learning_rate
+    with pytest.raises(ValueError, match="train.schedule='constant'"):
+        anneal_by_time_config(swapped, on)  # no cosine to replace

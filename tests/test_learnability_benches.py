@@ -31,12 +31,18 @@ def test_marn_learnability_trains_and_scores(tiny_dataset_root, tmp_path):
             *_common(tiny_dataset_root, out),
             "--iterations",
             "2",
+            "--anneal-by-time",  # over 5 minutes: the 3 steps run at falling rates near 1
+            "--minutes",
+            "5",
             "model.variant=1",
             "loss.flow_weight=0",
         ]  # fmt: skip
     )
     d = json.loads(out.read_text())
     assert d["meta"]["score"] == "test" and d["meta"]["cfg"]["train"]["marn_gt_fraction"] == 1.0
+    assert d["meta"]["anneal_by_time"] and d["meta"]["cfg"]["train"]["schedule"] == "constant"
+    lr = [r["lr_factor"] for r in d["rows"]]
+    assert all(0.01 < x < 1.0 for x in lr) and lr == sorted(lr, reverse=True), lr
     first, last = d["scores"][0], d["scores"][-1]
     assert (first["steps"], last["steps"]) == (0, STEPS) and first["instances"] >= 1
     # the identity update: refinement moves nothing yet (up to float32 rounding of the update)
@@ -54,6 +60,7 @@ def test_ppn_learnability_trains_and_scores(tiny_dataset_root, tmp_path):
     ppn_learnability.main([*_common(tiny_dataset_root, out), "--score-train", "3"])
     d = json.loads(out.read_text())
     assert d["meta"]["cfg"]["train"]["train_iterations"] == 0  # PPN alone
+    assert not d["meta"]["anneal_by_time"] and all(r["lr_factor"] == 1.0 for r in d["rows"])
     # the training images scored beside the held-out ones, at every score
     assert d["meta"]["score_train_images"] == 3
     assert all(s["train"]["instances"] >= 1 for s in d["scores"])
@@ -94,3 +101,6 @@ def test_ppn_learnability_rejects_fit_options_it_cannot_honour(tiny_dataset_root
     with pytest.raises(SystemExit):  # 4 training images give 2 batches of 2
         ppn_learnability.main([*args, "--fixed-batches", "5"])
     assert "--fixed-batches 5: the training split gives 2 batches" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # no cosine for --anneal-by-time to run over the time
+        ppn_learnability.main([*args, "--anneal-by-time", "train.schedule=constant"])
+    assert "--anneal-by-time replaces train.schedule=cosine" in capsys.readouterr().err
