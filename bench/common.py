@@ -7,6 +7,7 @@ import math
 import os
 import platform
 import resource
+import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
@@ -110,7 +111,8 @@ def add_learnability_args(parser: Any, score_every: int) -> None:
                         help="run train.schedule's cosine over the --minutes budget of wall "
                         "clock (from the first score, compile and scores included) instead of "
                         "over train.steps, so that a time cap ends every run's schedule "
-                        "whatever its step rate; --steps still caps the steps")  # fmt: skip
+                        "whatever its step rate; only --steps, if given, caps the "
+                        "steps")  # fmt: skip
     parser.add_argument("--out", default=None, help="JSON (default bench/results/...)")
     parser.add_argument("overrides", nargs="*", help="config overrides section.field=value")
 
@@ -159,8 +161,9 @@ def first_scenes(dataset: Any, num_scenes: int) -> Any:
 class Learnability:
     """What a learnability bench trains and scores on: the objects and model of the config,
     the loader of fresh augmented training batches, the held-out batches of 4 images, the
-    step count (`--steps`, else the config's), the steps per epoch and the batches of 4
-    training images (not augmented) that `--score-train` asks for (empty without it)."""
+    step count (`--steps`, else the config's; unbounded under `--anneal-by-time`), the steps
+    per epoch and the batches of 4 training images (not augmented) that `--score-train` asks
+    for (empty without it)."""
 
     objects: Any
     model: Any
@@ -209,9 +212,10 @@ def learnability_setup(cfg: Any, args: Any, score_train: int = 0) -> Learnabilit
     n_fit = min(score_train, len(train_ds))
     fit = np.linspace(0, len(train_ds) - 1, n_fit).round().astype(int)  # spread over the scenes
     steps_per_epoch = max(len(loader), 1)
+    anneal = bool(getattr(args, "anneal_by_time", False))
     meta = {"config": args.config, "cfg": to_dict(cfg), "score": args.score,
             "train_images": len(train_ds), "score_images": n_score, "score_train_images": n_fit,
-            "anneal_by_time": bool(getattr(args, "anneal_by_time", False)),
+            "anneal_by_time": anneal,
             "backend": jax.default_backend(), "device": device_name(),
             "jax": jax.__version__}  # fmt: skip
     return Learnability(
@@ -219,7 +223,8 @@ def learnability_setup(cfg: Any, args: Any, score_train: int = 0) -> Learnabilit
         model=model,
         loader=loader,
         score_batches=score_batches,
-        n_steps=args.steps or total_steps(cfg, steps_per_epoch),
+        # --anneal-by-time: the time budget ends the run, not train.steps (unless --steps)
+        n_steps=args.steps or (sys.maxsize if anneal else total_steps(cfg, steps_per_epoch)),
         steps_per_epoch=steps_per_epoch,
         meta=meta,
         train_score_batches=batches(Subset(train_ds, fit), n_fit) if n_fit else [],

@@ -5,22 +5,27 @@ and the learnability benches' cosine over the wall clock (`--anneal-by-time`) ag
 cosine over the steps."""
 
 import argparse
+import sys
 
 import jax
 import numpy as np
 import optax
 import pytest
+from conftest import dataset_overrides
 from scipy.spatial.transform import Rotation
 
 from bench.common import (
+    add_learnability_args,
     anneal_by_time_config,
     cached_splits,
     cut_passes,
     first_scenes,
+    learnability_setup,
     pose_error_parts,
     summarize_errors,
     time_cosine,
 )
+from jaxpose.checkpoints import total_steps
 from jaxpose.config import load_config
 
 RNG = np.random.default_rng(3)
@@ -162,3 +167,20 @@ def test_anneal_by_time_config_swaps_the_cosine_for_a_constant_rate():
     assert swapped.train.learning_rate == cfg.train.learning_rate
     with pytest.raises(ValueError, match="train.schedule='constant'"):
         anneal_by_time_config(swapped, on)  # no cosine to replace
+
+
+def test_anneal_by_time_leaves_the_step_count_to_the_time_budget(tiny_dataset_root):
+    """Without --steps, train.steps ends a run; under --anneal-by-time only the time (or an
+    explicit --steps) does, so that the schedule and the run end together."""
+    parser = argparse.ArgumentParser()
+    add_learnability_args(parser, score_every=10)
+    base = ["--score", "test", "--score-images", "2", *dataset_overrides(tiny_dataset_root),
+            "data.num_workers=0", "train.steps=7"]  # fmt: skip
+    for extra, expected in (([], 7), (["--anneal-by-time"], sys.maxsize),
+                            (["--anneal-by-time", "--steps", "5"], 5)):  # fmt: skip
+        args = parser.parse_intermixed_args([*base, *extra])
+        cfg = anneal_by_time_config(load_config(args.config, args.overrides), args)
+        setup = learnability_setup(cfg, args)
+        assert setup.n_steps == expected, extra
+        assert setup.meta["anneal_by_time"] == ("--anneal-by-time" in extra)
+    assert total_steps(cfg, setup.steps_per_epoch) == 7
