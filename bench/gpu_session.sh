@@ -73,12 +73,15 @@ train)
 joint)
   # a longer joint run of a CPU config (default configs/cpu) on the GPU: train for
   # TRAIN_SECONDS (JOINT_OVERRIDES, e.g. train.steps=40000), then evaluate.py from PPN's poses
-  # and from perturbed ground truth on the held-out images (2 iterations); JSON and logs in $OUT
+  # and from perturbed ground truth on the held-out images (2 iterations); JSON and logs in $OUT.
+  # JOINT_RESUME=1 continues the run that an earlier call on the same warm machine left (same
+  # JOINT_OVERRIDES), for a run longer than one call
   run=/tmp/jaxpose-joint
-  rm -rf "$run"
+  resume=()
+  if [ "${JOINT_RESUME:-0}" = 1 ]; then resume=(--resume); else rm -rf "$run"; fi
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   timeout $((${TRAIN_SECONDS:-300} + 150)) $py -m jaxpose.train --config ${CONFIG:-configs/cpu} \
-    --workdir "$run" train.time_limit_s=${TRAIN_SECONDS:-300} train.progress=false \
+    --workdir "$run" "${resume[@]}" train.time_limit_s=${TRAIN_SECONDS:-300} train.progress=false \
     data.num_workers=4 ${JOINT_OVERRIDES:-} 2>&1 | grep -v "^Module\|^   " > "$OUT/joint_log.txt"
   tail -25 "$OUT/joint_log.txt"
   cp "$run/metrics.jsonl" "$OUT/joint_metrics.jsonl" 2>/dev/null
