@@ -20,11 +20,12 @@ export PYTHONUNBUFFERED=1
 export PYTHONPATH=${PYTHONPATH:-}:$PWD
 py=${PYTHON:-python3}
 
-generate_tiny() {  # configs/tiny's dataset with these overrides, generated once before parallel runs
+generate() {  # config, overrides: its dataset, generated before the runs (outside their timeouts)
   $py -c "import sys; from jaxpose.config import load_config; \
-from jaxpose.data.datasets import build_datasets; build_datasets(load_config('configs/tiny', sys.argv[1:]))" \
+from jaxpose.data.datasets import build_datasets; build_datasets(load_config(sys.argv[1], sys.argv[2:]))" \
     "$@" 2>&1 | tail -1
 }
+generate_tiny() { generate configs/tiny "$@"; }  # configs/tiny's, once before parallel runs
 
 case "${1:?fps | fps-short | fps-min | train | torch}" in
 fps)
@@ -75,16 +76,18 @@ joint)
   # TRAIN_SECONDS (JOINT_OVERRIDES, e.g. train.steps=40000), then evaluate.py from PPN's poses
   # and from perturbed ground truth on the held-out images (2 iterations); JSON and logs in $OUT.
   # JOINT_RESUME=1 continues the run that an earlier call on the same warm machine left (same
-  # JOINT_OVERRIDES), for a run longer than one call
+  # JOINT_OVERRIDES), for a run longer than one call; JOINT_EVAL=0 skips the evaluation
   run=/tmp/jaxpose-joint
   resume=()
   if [ "${JOINT_RESUME:-0}" = 1 ]; then resume=(--resume); else rm -rf "$run"; fi
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  generate ${CONFIG:-configs/cpu} ${JOINT_OVERRIDES:-}
   timeout $((${TRAIN_SECONDS:-300} + 150)) $py -m jaxpose.train --config ${CONFIG:-configs/cpu} \
     --workdir "$run" "${resume[@]}" train.time_limit_s=${TRAIN_SECONDS:-300} train.progress=false \
     data.num_workers=4 ${JOINT_OVERRIDES:-} 2>&1 | grep -v "^Module\|^   " > "$OUT/joint_log.txt"
   tail -25 "$OUT/joint_log.txt"
   cp "$run/metrics.jsonl" "$OUT/joint_metrics.jsonl" 2>/dev/null
+  [ "${JOINT_EVAL:-1}" = 0 ] && exit 0
   for init in ppn perturbed-gt; do
     timeout 120 $py -m jaxpose.evaluate --checkpoint "$run" --iterations 2 --init $init \
       --max-images 48 --out "$OUT/joint_eval_$init" --no-progress 2>&1 | grep -v "^Module\|^   " \
