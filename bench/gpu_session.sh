@@ -83,7 +83,7 @@ joint)
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   generate ${CONFIG:-configs/cpu} ${JOINT_OVERRIDES:-}
   timeout $((${TRAIN_SECONDS:-300} + 150)) $py -m jaxpose.train --config ${CONFIG:-configs/cpu} \
-    --workdir "$run" "${resume[@]}" train.time_limit_s=${TRAIN_SECONDS:-300} train.progress=false \
+    --workdir "$run" ${resume[@]+"${resume[@]}"} train.time_limit_s=${TRAIN_SECONDS:-300} train.progress=false \
     data.num_workers=4 ${JOINT_OVERRIDES:-} 2>&1 | grep -v "^Module\|^   " > "$OUT/joint_log.txt"
   tail -25 "$OUT/joint_log.txt"
   cp "$run/metrics.jsonl" "$OUT/joint_metrics.jsonl" 2>/dev/null
