@@ -143,6 +143,14 @@ def time_cosine(elapsed_s: float, budget_s: float, floor: float = 0.01) -> float
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
+def lr_factor(args: Any, elapsed_s: float) -> float:
+    """The factor a learnability bench scales its updates by, `elapsed_s` after its first
+    score: 1 without `--anneal-by-time`, else `time_cosine` over the `--minutes` budget."""
+    if not getattr(args, "anneal_by_time", False):
+        return 1.0
+    return time_cosine(elapsed_s, 60 * args.minutes)
+
+
 def first_scenes(dataset: Any, num_scenes: int) -> Any:
     """The samples of the first `num_scenes` scene ids of `dataset` (all of them for 0 or for
     at least its scene count): fewer views with the held-out scenes unchanged. Raises

@@ -42,9 +42,9 @@ from bench.common import (  # noqa: E402
     add_learnability_args,
     anneal_by_time_config,
     learnability_setup,
+    lr_factor,
     pose_error_parts,
     summarize_errors,
-    time_cosine,
 )
 from jaxpose import compile_options  # noqa: E402
 from jaxpose.checkpoints import graft_pretrained, init_key, make_optimizer  # noqa: E402
@@ -146,7 +146,7 @@ def main(argv=None) -> None:
     opt_state = optimizer.init(variables["marn"]["params"])
 
     @compile_options.jit
-    def step(marn, opt_state, batch, i, lr_factor):
+    def step(marn, opt_state, batch, i, scale):
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), i)
 
         def loss_fn(params):
@@ -159,7 +159,7 @@ def main(argv=None) -> None:
 
         (_, (terms, new_marn)), grads = jax.value_and_grad(loss_fn, has_aux=True)(marn["params"])
         updates, opt_state = optimizer.update(grads, opt_state, marn["params"])
-        updates = jax.tree.map(lambda u: lr_factor * u, updates)  # --anneal-by-time, else 1
+        updates = jax.tree.map(lambda u: scale * u, updates)  # lr_factor: --anneal-by-time
         new_marn = {**new_marn, "params": optax.apply_updates(marn["params"], updates)}
         return new_marn, opt_state, terms
 
@@ -187,7 +187,6 @@ def main(argv=None) -> None:
 
     print(f"{'steps':>6} {'L_ref mm':>9} {'input mm':>9} {'ratio':>7} {'L_upd':>7} "
           f"{'L_flow':>7} {'peak':>7} {'s':>6}")  # fmt: skip
-    anneal = args.anneal_by_time  # the cosine over the wall clock, not the steps
     t0 = time.perf_counter()
     do_score(0, 0.0)
     it, i = iter(loader), 0
@@ -197,7 +196,7 @@ def main(argv=None) -> None:
         except StopIteration:
             it = iter(loader)
             continue
-        lr = time_cosine(time.perf_counter() - t0, 60 * args.minutes) if anneal else 1.0
+        lr = lr_factor(args, time.perf_counter() - t0)  # --anneal-by-time, else 1
         marn, opt_state, terms = step(marn, opt_state, device_batch(batch), i, lr)
         i += 1
         window.append({**{k: float(v) for k, v in terms.items()}, "lr_factor": lr})

@@ -59,7 +59,7 @@ from bench.common import (  # noqa: E402
     add_learnability_args,
     anneal_by_time_config,
     learnability_setup,
-    time_cosine,
+    lr_factor,
 )
 from jaxpose import compile_options, decode, geometry, losses  # noqa: E402
 from jaxpose.batch_stats import precise_batch_stats  # noqa: E402
@@ -198,7 +198,7 @@ def main(argv=None) -> None:
     opt_state = optimizer.init(variables["ppn"]["params"])
 
     @compile_options.jit
-    def step(ppn, opt_state, batch, lambdas, lr_factor):
+    def step(ppn, opt_state, batch, lambdas, scale):
         def loss_fn(params):
             v = {**variables, "ppn": {**ppn, "params": params}}
             key = jax.random.PRNGKey(0)  # no MARN: nothing random in the loss
@@ -207,7 +207,7 @@ def main(argv=None) -> None:
 
         (_, (terms, new_ppn)), grads = jax.value_and_grad(loss_fn, has_aux=True)(ppn["params"])
         updates, opt_state = optimizer.update(grads, opt_state, ppn["params"])
-        updates = jax.tree.map(lambda u: lr_factor * u, updates)  # --anneal-by-time, else 1
+        updates = jax.tree.map(lambda u: scale * u, updates)  # lr_factor: --anneal-by-time
         new_ppn = {**new_ppn, "params": optax.apply_updates(ppn["params"], updates)}
         return new_ppn, opt_state, terms
 
@@ -261,7 +261,6 @@ def main(argv=None) -> None:
         out.write_text(json.dumps({"meta": meta, "rows": rows, "scores": scores}, indent=1))
 
     print(f"{'steps':>6} {'L_pose':>8} {'L_conf':>8} {'s':>6}")
-    anneal = args.anneal_by_time  # the cosine over the wall clock, not the steps
     t0 = time.perf_counter()
     do_score(0, 0.0)
     it, i = iter(loader), 0
@@ -275,7 +274,7 @@ def main(argv=None) -> None:
                 it = iter(loader)
                 continue
         lambdas = lambdas_for_epoch(cfg, i // steps_per_epoch)
-        lr = time_cosine(time.perf_counter() - t0, 60 * args.minutes) if anneal else 1.0
+        lr = lr_factor(args, time.perf_counter() - t0)  # --anneal-by-time, else 1
         ppn, opt_state, terms = step(ppn, opt_state, batch, lambdas, lr)
         i += 1
         window.append({**{k: float(v) for k, v in terms.items()}, "lr_factor": lr})

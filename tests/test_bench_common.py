@@ -21,6 +21,7 @@ from bench.common import (
     cut_passes,
     first_scenes,
     learnability_setup,
+    lr_factor,
     pose_error_parts,
     summarize_errors,
     time_cosine,
@@ -154,6 +155,15 @@ def test_time_cosine_is_optax_cosine_of_the_elapsed_fraction():
     assert time_cosine(2 * budget, budget) == pytest.approx(0.01)
     with pytest.raises(ValueError, match="budget_s"):
         time_cosine(1.0, 0.0)
+
+
+def test_lr_factor_is_one_without_the_flag_and_the_cosine_over_the_minutes_with_it():
+    off = argparse.Namespace(anneal_by_time=False, minutes=2.0)
+    on = argparse.Namespace(anneal_by_time=True, minutes=2.0)
+    for elapsed in (0.0, 30.0, 60.0, 120.0, 500.0):
+        assert lr_factor(off, elapsed) == 1.0
+        assert lr_factor(on, elapsed) == time_cosine(elapsed, 120.0)
+    assert lr_factor(on, 60.0) == pytest.approx(0.505)  # half the budget: half-way to 1 %
 
 
 def test_anneal_by_time_config_swaps_the_cosine_for_a_constant_rate():
